@@ -172,25 +172,34 @@ def test_a_softer_patch_sinks_the_wheels_over_it_more():
     assert min(soft) > max(firm) + 0.008
 
 
-@pytest.mark.xfail(strict=True, reason="issue 24 (open): with the Reece-form slip-sinkage the soft patch's "
-                   "sand no longer sinks the wheels deeper than the field's (15.5 against 16.0 mm)")
 def test_the_scenario_terrain_reaches_the_plant_where_the_patch_is():
+    """soft-patch.toml through the plant: a wheel whose centre is on the patch (its soil weight
+    >= 0.9) sinks deeper than any wheel on the field sand (weight 0). The wheel's own position
+    decides, not the rover's: the open loop turns right (about 0.15 rad by X = 2 m), so its
+    left wheels only cross the corner of the patch (weight at most 0.97), whose edge y = 0 is
+    the path, and leave it within 0.6 m."""
     run = PlantRun(load_scenario("scenarios/soft-patch.toml"))
     patch = run.scenario.terrain.patch[0]
-    left = run.rover.indices("left")
-    before, inside = [], []
+    row = [patch.x_min, patch.x_max, patch.y_min, patch.y_max, patch.edge]
+    wheels = [(w.x, w.y) for w in run.rover.wheels]
+    field, soft = [], []
     from schemas.messages import WheelCommand
     cmd = WheelCommand(stamp_ns=0, seq=0, mode="open", imu_stamp_ns=0, tick=0, v=[0.5] * 4)
-    while run.truth().pose.x < patch.x_min + 0.6:  # open loop drifts right: not much further
+    while run.truth().pose.x < patch.x_min + 1.0:
         run.apply(0, cmd)
         run.step()
         truth = run.truth()
-        z = min(truth.wheels[i].sinkage for i in left)  # front (x + 0.3) and rear (x - 0.3)
-        if 0.5 < truth.pose.x < patch.x_min - 0.3 - 0.1:
-            before.append(z)
-        elif truth.pose.x > patch.x_min + 0.3 + 0.1:
-            inside.append(z)
-    assert inside and min(inside) > max(before) + 0.005  # soft sand: a third deeper at least
+        if truth.pose.x < 0.5:  # after the spin-up
+            continue
+        c, s = math.cos(truth.pose.yaw), math.sin(truth.pose.yaw)
+        for (x, y), wheel in zip(wheels, truth.wheels):
+            weight = _patch_weight(row, truth.pose.x + c * x - s * y, truth.pose.y + s * x + c * y)
+            if weight >= 0.9:
+                soft.append(wheel.sinkage)
+            elif weight == 0.0:
+                field.append(wheel.sinkage)
+    assert soft and field
+    assert min(soft) > max(field) + 0.005  # soft sand: a third deeper at least
 
 
 @pytest.mark.parametrize("old, new, match", [
