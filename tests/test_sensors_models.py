@@ -18,7 +18,7 @@ from schemas.messages import Pose, Truth, Twist, WheelTruth
 from services.config import ConfigError, config_path, from_dict, load_config
 from services.rover import load_rover
 from services.sensors import node
-from services.sensors.config import IDENTITY, SensorsConfig, TriadConfig, check_imu_rate, ft_mount
+from services.sensors.config import IDENTITY, SensorsConfig, TriadConfig, check_imu_rate, ft_mount, triad
 from services.sensors.models import ChannelModel, ImuModel, RateSchedule, wheel_force
 from services.sensors.sim import BadTruth, SimSensors
 
@@ -29,10 +29,20 @@ WHEELS = EX1.names
 SIDE = {w.name: w.side for r in (EX1, SIX) for w in r.wheels}
 
 
+# The model's tests run its F/T channels as an ATI Mini40 SI-80-4 (the sensor shipped before
+# issue 24; these figures are in the tests below): the model is the same for any calibration,
+# the shipped one (configs/sensors.toml, a Mini45 SI-290-10) only changes the numbers.
+MINI40 = {"ft.force.range": [80.0, 80.0, 240.0], "ft.force.resolution": [0.02, 0.02, 0.04],
+          "ft.force.noise_rms": [0.02, 0.02, 0.04], "ft.torque.range": 4.0,
+          "ft.torque.resolution": 5.0e-4, "ft.torque.noise_rms": 5.0e-4,
+          "ft.offset_sigma": [1.6, 1.6, 4.8, 0.08, 0.08, 0.08]}
+
+
 def config(**changes) -> SensorsConfig:
-    """The shipped config with nested changes, e.g. config(**{"imu.gyro.bias": 0.01})."""
+    """The shipped config as a Mini40 (MINI40) with nested changes, e.g.
+    config(**{"imu.gyro.bias": 0.01})."""
     data = msgspec.to_builtins(load_config("sensors.toml", SensorsConfig))
-    for path, value in changes.items():
+    for path, value in {**MINI40, **changes}.items():
         *parents, leaf = path.split(".")
         target = data
         for name in parents:
@@ -470,8 +480,8 @@ def test_no_nan_for_finite_inputs_however_large(mount):
 def test_ft_config_bounds_name_the_field(tmp_path):
     data = msgspec.to_builtins(load_config("sensors.toml", SensorsConfig))
     for path, bad, what in (("ft.crosstalk", [0.2] * 6, r"\$\.ft\.crosstalk\[0\]"),
-                            ("ft.offset_sigma", [1.0, 1.0, 300.0, 0.0, 0.0, 0.0],
-                             r"offset_sigma 300.0 on Fz is beyond the range \+-240.0 - at `\$\.ft`"),
+                            ("ft.offset_sigma", [1.0, 1.0, 600.0, 0.0, 0.0, 0.0],
+                             r"offset_sigma 600.0 on Fz is beyond the range \+-580.0 - at `\$\.ft`"),
                             ("ft.assembly_mass_kg", -1.0, r"\$\.ft\.assembly_mass_kg"),
                             ("ft.mount", [1.0] * 8, r"\$\.ft\.mount")):
         with pytest.raises(ConfigError, match=r"^s\.toml: .*" + what):
@@ -561,9 +571,32 @@ def test_shipped_config_and_errors_name_file_and_field(tmp_path):
     bad.write_text(text.replace("rate_hz = 200.0   ", "rate_hz = -5.0   ", 1))
     with pytest.raises(ConfigError, match=r"bad\.toml.*imu\.rate_hz"):
         load_config(bad, SensorsConfig)
-    bad.write_text(text.replace("range = [80.0, 80.0, 240.0]", "range = [80.0, 240.0]"))
+    bad.write_text(text.replace("range = [290.0, 290.0, 580.0]", "range = [290.0, 580.0]"))
     with pytest.raises(ConfigError, match=r"ft\.force\.range"):
         load_config(bad, SensorsConfig)
+
+
+def test_the_shipped_ft_reads_the_drives_torque_and_a_clean_paper_run_never_saturates_it():
+    """The F/T carries the soil's torque about the axle (Ty), which a wheel pushing at its drive's
+    limit makes the drive's torque: the shipped torque range is above EX1's peak drive torque,
+    and the paper's 10 m deceleration-only run (in process, the services' cores, as `rover up`
+    runs them) saturates no channel of any wheel. With the Mini40 SI-80-4 (+-4 N m) shipped
+    before, the rear left wheel's re-acceleration after each correction (4.3 N m) and the
+    spin-up (6.1 N m on every wheel) saturated Ty 60-70 times a run."""
+    from services.lab.closed_loop import sensors_for, simulate
+    from services.plant.params import load_vehicle
+    from services.plant.scenario import load_scenario
+
+    shipped = load_config("sensors.toml", SensorsConfig).ft
+    assert min(triad(shipped.torque.range)) > load_vehicle().motor.peak_torque
+    scenario = load_scenario("scenarios/paper.toml")
+    record = simulate(scenario, mode="decel", distance_m=10.0)
+    assert record.truths[-1].pose.x > 9.5  # the whole run
+    sensors = SimSensors(sensors_for(scenario.seed), EX1)  # the run's sensors, re-played
+    for t in record.truths:
+        sensors.step(t)
+    assert sensors.ft.channels.samples * EX1.count == len(record.wrenches)  # every sample
+    assert sensors.ft.channels.saturations == 0
 
 
 def test_command_line_overrides_seed_and_rates():
@@ -751,7 +784,7 @@ def test_every_value_is_bounded_and_an_extreme_one_is_refused_naming_the_field()
                 refused.append(extreme)
         assert refused, f"{path}: no bound refuses {extremes}"
     for path, bad, what in (("imu.gyro.bias", 40.0, "bias 40.0 on axis x is beyond the range"),
-                            ("ft.force.resolution", [0.02, 0.02, 300.0], "resolution 300.0 on axis z"),
+                            ("ft.force.resolution", [0.02, 0.02, 600.0], "resolution 600.0 on axis z"),
                             ("imu.gravity", 0.0, "imu.gravity"), ("imu.rate_hz", 2e4, "imu.rate_hz")):
         with pytest.raises(ConfigError, match=what):
             from_dict(_set(data, path, bad), SensorsConfig, "s.toml")
