@@ -140,15 +140,11 @@ def test_calibrated_default_matches_the_row_within_one_std(calibrated_rows, cell
     assert abs(sim_mean - mean) <= std
 
 
-@pytest.mark.parametrize("side", [
-    "left",
-    pytest.param("right", marks=pytest.mark.xfail(
-        strict=True, reason="issue 24's fit ends with the OFF-right spread at 0.49 x the "
-                            "paper's (1.44 against 2.92 N), just outside the factor of two; "
-                            "docs/calibration.md")),
-])
+@pytest.mark.parametrize("side", ["left", "right"])
 def test_calibrated_off_spread_within_a_factor_of_two(calibrated_rows, side):
-    """Issue 15's criterion: the OFF spread within a factor of two of the paper's."""
+    """Issue 15's criterion: the OFF spread within a factor of two of the paper's. The right
+    side's 0.501 x is at the edge (0.494 x through the Mini40 sensor shipped before issue 24's
+    drive: the Mini45's coarser resolution adds its noise; docs/calibration.md)."""
     _, std = CALIBRATION_ROW[("open", side)]
     _, sim_std = paper_statistic(calibrated_rows[("open", side)])
     assert 0.5 <= sim_std / std <= 2.0
