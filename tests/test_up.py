@@ -279,9 +279,9 @@ def test_a_six_wheel_rover_runs_to_its_summary_with_six_wheels_in_every_message(
         run = {m.name: m.metadata for m in make_reader(f).iter_metadata()}["rover.run"]
     assert run["run"] == "t"  # the run's name, not the file's stem "run"
     assert re.search(r"^faults", result.stdout, re.M)
-    # the start-up transient may saturate an F/T channel (the motors at their torque limit):
-    # it is reported and cleared, not left active for the whole run
-    assert not re.search(r"ft_saturated x\d+, still active", result.stdout), result.stdout
+    # the F/T sensors are sized to the drives (docs/sensors.md): not even the spin-up from
+    # rest, the drives at their 8.3 N m peak, saturates a channel
+    assert "ft_saturated" not in result.stdout, result.stdout
     assert run["rover"] == "rovers/six-wheel.toml"  # the log names its rover (a bundled file)
     report = subprocess.run([sys.executable, "-m", "services.cli", "report", "runs/t/run.mcap"],
                             cwd=tmp_path, capture_output=True, text=True, timeout=120)
