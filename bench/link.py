@@ -32,7 +32,7 @@ The machine is shared: the figures are noisy.
 beside a reader frozen with SIGSTOP (5 kB messages at 1,400 a second, so that its socket
 buffers fill within a second), the longest gap a live reader of the same router sees, with
 the router forwarding as the publisher asked (BLOCK) and as the stack's routers do (DROP,
-services.bus.router_qos and ROUTER_TX_QUEUE), and what the live reader lost.
+services.bus.router_qos and TX_QUEUE), and what the live reader lost.
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def frozen_reader(endpoint: str, seconds: float = 8.0) -> None:
 def frozen_reader_gaps(forward_with_drop: bool, seconds: float = 8.0) -> dict:
     """The longest gap [s] at a live reader, and what it lost, beside a frozen one."""
     import socket
-    from services.bus import ROUTER_TX_QUEUE, Bus, BusConfig, router_qos
+    from services.bus import TX_QUEUE, Bus, BusConfig, router_qos
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
@@ -123,7 +123,7 @@ def frozen_reader_gaps(forward_with_drop: bool, seconds: float = 8.0) -> dict:
             "cfg = BusConfig(mode='router', listen=[sys.argv[1]]).zenoh()\n"
             "for k, v in json.loads(sys.argv[2]).items(): cfg.insert_json5(k, json.dumps(v))\n"
             "s = zenoh.open(cfg); print('up', flush=True); sys.stdin.readline(); s.close()\n")
-    settings = ({"qos/network": router_qos(), **{f"transport/link/tx/queue/{k}": v for k, v in ROUTER_TX_QUEUE.items()}}
+    settings = ({"qos/network": router_qos(), **{f"transport/link/tx/queue/{k}": v for k, v in TX_QUEUE.items()}}
                 if forward_with_drop else {"qos/network": []})
     router = subprocess.Popen([sys.executable, "-c", code, endpoint, json.dumps(settings)], cwd=ROOT,
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)

@@ -29,8 +29,12 @@ __all__ = [
     "BusConfig", "Bus", "Publisher", "add_bus_args", "bus_config_from_args",
     "BusError", "run_router", "wait_for_stop", "stop_on_signals", "DEFAULT_ROUTER",
     "MAX_MESSAGE_BYTES", "SIZE_CAP_SETTINGS", "size_cap_filter", "router_qos", "ground_view",
-    "IDENTITY_METADATA", "ROUTER_TX_QUEUE",
+    "IDENTITY_METADATA", "TX_QUEUE",
 ]
+
+# zenoh's own log, only when asked: RUST_LOG=zenoh_transport::common::pipeline=trace rover up
+# shows every message a session drops, in the log of the process that dropped it
+zenoh.try_init_log_from_env()
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 FAULT_REPORT_INTERVAL_S = 0.05  # at most one fault message per code per interval [s]
@@ -62,21 +66,26 @@ def router_qos() -> list[dict]:
     router's thread that forwards the rover's loop never waits for it (zenoh holds a BLOCK
     message up to ``block/wait_before_close``, 5 s, for a full queue, and with it every
     message behind it from that publisher: the issue-22 stalls of 0.25 s to 11 s). A live
-    reader keeps its queue from filling with :data:`ROUTER_TX_QUEUE`.
+    reader keeps its queue from filling with :data:`TX_QUEUE`.
     """
     return [{"id": "never_block_the_rover", "messages": ["put", "delete"], "flows": ["egress"],
              "key_exprs": ["rover/**"], "overwrite": {"congestion_control": "drop"}}]
 
 
-# The router's transmit queue toward each reader (``transport/link/tx/queue``): 16 batches per
-# data priority (zenoh's most; 2 by default) and a message waits up to 10 ms for a free one
-# before it is dropped (1 ms by default). Measured here on 2 loaded cores (load 15), 1,400
-# msg/s through a router with DROP: the default queue lost 1.5 % (84 of 5,530) at a live
+# Every session's transmit queue (``transport/link/tx/queue``; the router's toward each
+# reader, each service's toward the router): 16 batches per data priority (zenoh's most; 2 by
+# default) and a message of congestion control DROP waits up to 10 ms for a free one before it
+# is dropped (1 ms by default). A service's queue: zenoh's default dropped state/wheels at the
+# realtime plant itself, a put now and then (1-7 in a 10 m `rover up`, zenoh's pipeline trace:
+# "dropped because it's over the deadline" in the plant alone, none at the router), whenever
+# its transmit thread was not scheduled within 1 ms while its two batches were taken by the
+# express truth. A router's queue toward a reader, measured here on 2 loaded cores (load 15),
+# 1,400 msg/s through a router with DROP: the default queue lost 1.5 % (84 of 5,530) at a live
 # reader on loopback, this one 0 of 4,382; beside a frozen reader (5 kB messages) the live
-# reader's longest gap was 30 ms with this queue, 5.0 s with BLOCK (zenoh drops at once
-# while a queue stays full, so the 10 ms are spent once per congestion, not per message).
-ROUTER_TX_QUEUE = {"size": {"data_high": 16, "data": 16, "data_low": 16},
-                   "congestion_control": {"drop": {"wait_before_drop": 10_000}}}
+# reader's longest gap was 30 ms with this queue, 5.0 s with BLOCK (zenoh drops at once while
+# a queue stays full, so the 10 ms are spent once per congestion, not per message).
+TX_QUEUE = {"size": {"data_high": 16, "data": 16, "data_low": 16},
+            "congestion_control": {"drop": {"wait_before_drop": 10_000}}}
 
 
 def ground_view(interface: str, rate_hz: float, rover_id: str = "ex1") -> list[dict]:
@@ -137,10 +146,11 @@ class BusConfig(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
         file_mode = json.loads(cfg.get_json("mode"))  # None: the file does not say
         mode = self.mode or file_mode or "client"
         cfg.insert_json5("mode", json.dumps(mode))
-        if mode == "router" and not self.zenoh_config:
-            cfg.insert_json5("qos/network", json.dumps(router_qos()))
-            for name, value in ROUTER_TX_QUEUE.items():
+        if not self.zenoh_config:
+            for name, value in TX_QUEUE.items():
                 cfg.insert_json5(f"transport/link/tx/queue/{name}", json.dumps(value))
+            if mode == "router":
+                cfg.insert_json5("qos/network", json.dumps(router_qos()))
         if self.ground_view:
             cfg.insert_json5("downsampling", json.dumps(ground_view(*self.ground_view, self.rover_id)))
         connect = self.connect

@@ -45,7 +45,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from schemas.keys import Keys
-from services.bus import IDENTITY_METADATA, MAX_MESSAGE_BYTES, ROUTER_TX_QUEUE, router_qos, size_cap_filter
+from services.bus import IDENTITY_METADATA, MAX_MESSAGE_BYTES, TX_QUEUE, router_qos, size_cap_filter
 from services.config import ConfigError
 
 __all__ = ["configure", "main", "init_keys", "IDENTITIES", "TARGETS", "Identity", "access_control",
@@ -238,7 +238,7 @@ def router_config(directory: Path, listen: list[str], keys: Keys, identities: di
         "listen": {"endpoints": listen},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
-            "link": {"protocols": ["tls"], "tx": {"lease": LEASE_MS, "queue": ROUTER_TX_QUEUE},
+            "link": {"protocols": ["tls"], "tx": {"lease": LEASE_MS, "queue": TX_QUEUE},
                      "rx": {"max_message_size": MAX_MESSAGE_BYTES}, "tls": _tls(directory, ROUTER, "listen")},
             "shared_memory": {"enabled": False},
             "auth": {"usrpwd": {"dictionary_file": str(directory / "users.txt")}},
@@ -259,7 +259,7 @@ def client_config(directory: Path, name: str, password: str, connect: str) -> di
                     "retry": {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
-            "link": {"protocols": ["tls"], "tx": {"lease": LEASE_MS},
+            "link": {"protocols": ["tls"], "tx": {"lease": LEASE_MS, "queue": TX_QUEUE},
                      "rx": {"max_message_size": MAX_MESSAGE_BYTES}, "tls": _tls(directory, name, "connect")},
             "unicast": {"open_timeout": OPEN_TIMEOUT_MS},
             "shared_memory": {"enabled": False},

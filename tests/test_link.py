@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -19,7 +20,7 @@ from mcap.reader import make_reader
 
 from schemas.keys import Keys
 from schemas.messages import Fault, Imu, Vec3
-from services.bus import Bus, BusConfig, ground_view, router_qos
+from services.bus import TX_QUEUE, Bus, BusConfig, ground_view, router_qos
 from services.logger.holes import HOLE_CODE, Holes
 from services.logger.mcaplog import LogWriter
 from services.logger.tools import format_summary, summarize
@@ -165,6 +166,37 @@ def test_the_logger_faults_while_the_link_is_down_and_counts_every_message_lost(
     assert f"{KEYS.imu}={missing}" in info.stdout and f"LOST: {missing} messages missing" in info.stdout
 
 
+def test_a_drop_message_is_not_lost_at_its_source_while_its_link_drains_slowly(procs):
+    """The realtime plant's state/wheels (DROP, between express BLOCK truths) was lost at the
+    plant itself whenever its transmit thread fell 1 ms behind (zenoh's 2-batch queue): here
+    the link stops draining (the router paused, tiny socket buffers) while six 30 kB BLOCK
+    messages take six batches, then one DROP message is put: every session of the stack
+    queues it (services.bus.TX_QUEUE) and it arrives once the link drains."""
+    port = free_port()
+    router = procs.start("router", "--listen", f"tcp/127.0.0.1:{port}#so_rcvbuf=4096")
+    assert wait_until(lambda: accepts(port), timeout=10), "router did not come up"
+    got = {"block": 0, "drop": 0}
+    with Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "reader") as reader, \
+            Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}#so_sndbuf=4096"]), "plant") as plant:
+        reader.subscribe_raw(KEYS.truth, lambda payload, key: got.__setitem__("block", got["block"] + 1))
+        reader.subscribe_raw(KEYS.state_wheels, lambda payload, key: got.__setitem__("drop", got["drop"] + 1))
+        block = plant.publisher(KEYS.truth, reliable_block=True)
+        drop = plant.publisher(KEYS.state_wheels, express=False)
+        block.put_raw(b"ready")
+        assert wait_until(lambda: got["block"] == 1, timeout=10), "the reader never heard the publisher"
+        router.send_signal(signal.SIGSTOP)
+        try:
+            blocked = threading.Thread(target=lambda: [block.put_raw(bytes(30_000)) for _ in range(6)])
+            blocked.start()  # with zenoh's 2 batches the third put waits here for the router
+            time.sleep(0.3)  # the six puts have taken what batches there are
+            drop.put_raw(b"state")
+        finally:
+            router.send_signal(signal.SIGCONT)
+        blocked.join(10)
+        assert wait_until(lambda: got["block"] == 7 and got["drop"] == 1, timeout=10), got
+    assert got == {"block": 7, "drop": 1}
+
+
 # -- the router toward the ground, over a veth pair -----------------------------------------
 def _netns_missing() -> str | None:
     if os.geteuid() != 0:
@@ -274,6 +306,10 @@ def test_every_router_of_the_stack_forwards_with_drop_and_the_ground_view_spares
         assert given == router_qos()
     client = BusConfig(connect=[f"tcp/127.0.0.1:{free_port()}"]).zenoh()
     assert json.loads(client.get_json("qos/network")) == []  # a publisher's BLOCK holds on its own link
+    for cfg in (shipped, default, client):  # a DROP put waits for a batch as long at its source
+        assert json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == TX_QUEUE["size"]["data"]
+        assert json.loads(cfg.get_json("transport/link/tx/queue/congestion_control/drop/wait_before_drop")) \
+            == TX_QUEUE["congestion_control"]["drop"]["wait_before_drop"]
     [view] = ground_view("wlan0", 10.0)
     assert view["interfaces"] == ["wlan0"] and view["flows"] == ["egress"]
     assert all("/fault" not in r["key_expr"] and "/alive" not in r["key_expr"] for r in view["rules"])

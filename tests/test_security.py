@@ -23,9 +23,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from schemas.keys import Keys
 from schemas.messages import Fault, Imu, PrismPosition, Vec3, WheelCommand
-from services.bus import IDENTITY_METADATA, MAX_MESSAGE_BYTES, Bus, BusConfig, BusError, router_qos
+from services.bus import IDENTITY_METADATA, MAX_MESSAGE_BYTES, TX_QUEUE, Bus, BusConfig, BusError, router_qos
 from services.config import ConfigError
-from services.keys import IDENTITIES, TARGETS, access_control, init_keys, parse_endpoint
+from services.keys import IDENTITIES, LEASE_MS, TARGETS, access_control, init_keys, parse_endpoint
 from tests.conftest import ROOT, accepts, free_port, wait_alive, wait_until
 
 ENC = msgspec.msgpack.Encoder()
@@ -115,6 +115,8 @@ def test_keys_init_writes_a_ca_certificates_logins_and_configs_zenoh_accepts(key
         assert cfg["transport"]["link"]["tls"]["enable_mtls"] is True
         assert cfg["low_pass_filter"][0]["size_limit"] == MAX_MESSAGE_BYTES
         assert cfg["metadata"] == {IDENTITY_METADATA: name}  # its faults go on fault/<name>
+        assert cfg["transport"]["link"]["tx"]["queue"] == TX_QUEUE  # a DROP put is not lost at its source
+        assert cfg["transport"]["link"]["tx"]["lease"] == LEASE_MS  # a frozen one is noticed in about 1 s
     router = load_json5(d / "router.json5")
     assert router["qos"]["network"] == router_qos()  # the router never waits for a reader
     assert router["listen"]["endpoints"] == [keys.rover_endpoint]
