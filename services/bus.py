@@ -24,6 +24,7 @@ import zenoh
 from schemas.keys import Keys
 from schemas.messages import Fault, rejection
 from services.config import ConfigError, config_path
+from services.peers import LEAVING_CODE, PEER_LOST_CODE, Peers
 
 __all__ = [
     "BusConfig", "Bus", "Publisher", "add_bus_args", "bus_config_from_args",
@@ -253,20 +254,26 @@ class Bus:
         self.identity = metadata.get(IDENTITY_METADATA) if isinstance(metadata, dict) else None
         # faults go out in the name of the identity (fault/ground for the ground's logger),
         # the service's own name without one
-        self._fault_pub = Publisher(self._session.declare_publisher(self.keys.fault(self.identity or service)))
+        # BLOCK: a fault (or a goodbye) is rare and never dropped at its source
+        self._fault_pub = Publisher(self._session.declare_publisher(
+            self.keys.fault(self.identity or service), congestion_control=zenoh.CongestionControl.BLOCK))
         self._fault_seq = 0
 
     # -- lifecycle -----------------------------------------------------------------------
     def __enter__(self) -> "Bus":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # a service that stops says goodbye; one that dies of an error vanishes (peer_lost)
+        self.close(leaving=exc_type is None or issubclass(exc_type, (KeyboardInterrupt, SystemExit)))
 
-    def close(self) -> None:
-        """Undeclare everything and close the session (idempotent)."""
+    def close(self, leaving: bool = True) -> None:
+        """Say goodbye (``leaving``, services.peers), undeclare everything and close the
+        session (idempotent)."""
         if self._session is None:
             return
+        if leaving:
+            self._goodbye()
         for entity in reversed(self._closables):  # no more samples, so no more faults from them
             try:
                 entity.undeclare()
@@ -295,17 +302,31 @@ class Bus:
         self._closables.append(pub)
         return Publisher(pub)
 
+    @property
+    def token_key(self) -> str:
+        """This session's liveliness token: ``rover/<id>/alive/<identity>``, or
+        ``alive/<service>`` without an identity (the only token the router lets it hold)."""
+        return self.keys.alive(self.identity or self.service)
+
     def alive(self, up: bool = True) -> None:
-        """Declare this service's liveliness token ``rover/<id>/alive/<service>``; with
-        ``up`` False, undeclare it (the service's work is done: the simulated plant at the
+        """Declare this service's liveliness token (:attr:`token_key`); with ``up`` False,
+        say goodbye and undeclare it (the service's work is done: the simulated plant at the
         end of its run, so that the controller expects its IMU stream to end)."""
         if up:
-            self._token = self._session.liveliness().declare_token(self.keys.alive(self.service))
+            self._token = self._session.liveliness().declare_token(self.token_key)
             self._closables.append(self._token)
         elif self._token is not None:
+            self._goodbye()
             self._closables.remove(self._token)
             self._token.undeclare()
             self._token = None
+
+    def _goodbye(self) -> None:
+        """Before the token goes on purpose: a ``leaving`` event naming it, so that the
+        router's watch (services.peers) knows it for no fault."""
+        if self._token is not None:
+            self.fault(LEAVING_CODE, f"{self.service} stops: its token goes on purpose", self.token_key,
+                       count=0, active=False, force=True)
 
     def fault(self, code: str, reason: str, key: str = "", count: int = 1,
               active: bool = True, stamp_ns: int | None = None, force: bool = False) -> None:
@@ -434,20 +455,35 @@ def wait_for_stop(stop: threading.Event | None = None, poll_s: float = 0.2) -> t
     return stop
 
 
+PEER_CHECK_S = 0.1  # how often the router judges the tokens that went (services.peers) [s]
+
+
 def run_router(listen: list[str], zenoh_config: str | None = None,
                stop: threading.Event | None = None,
-               ground_view: tuple[str, float] | None = None) -> None:
+               ground_view: tuple[str, float] | None = None, rover_id: str = "ex1") -> None:
     """Run a Zenoh router in this process until SIGINT/SIGTERM; ``ground_view``:
-    (interface, Hz) downsamples the rover's streams toward the ground."""
+    (interface, Hz) downsamples the rover's streams toward the ground.
+
+    It holds ``rover/<rover_id>/alive/router`` (the logger's sign that its link is up) and
+    watches the rover's tokens: one that goes without a goodbye is a ``peer_lost`` fault on
+    ``fault/router`` naming it (``key`` its token), cleared once every lost peer is back
+    (services.peers)."""
     config = BusConfig(mode="router", listen=listen or None, zenoh_config=zenoh_config,
-                       ground_view=ground_view)
+                       ground_view=ground_view, rover_id=rover_id)
     stop = stop or stop_on_signals()
+    peers = Peers()
     with Bus(config, "router") as bus:
+        bus.watch_alive(lambda name, up: peers.token(name, up, time.monotonic()))
+        bus.subscribe(bus.keys.fault_all, Fault, lambda fault, key: fault.code == LEAVING_CODE
+                      and peers.leaving(fault.key.rsplit("/", 1)[-1], time.monotonic()))
         bus.alive()
         endpoints = json.loads(config.zenoh().get_json("listen/endpoints"))  # flags or file
         if isinstance(endpoints, dict):  # a file's per-mode form, or zenoh's default
             endpoints = endpoints.get("router", [])
-        print(f"router listening on {', '.join(endpoints) or 'zenoh defaults'}"
+        print(f"router listening on {', '.join(endpoints) or 'zenoh defaults'} for rover {rover_id}"
               + (f"; the ground view out of {ground_view[0]} at {ground_view[1]:g} Hz" if ground_view else ""),
               flush=True)
-        wait_for_stop(stop)
+        while not stop.wait(PEER_CHECK_S):
+            for report in peers.tick(time.monotonic()):
+                bus.fault(PEER_LOST_CODE, report.reason, bus.keys.alive(report.name), count=report.count,
+                          active=report.active, force=True)

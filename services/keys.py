@@ -13,8 +13,8 @@ and a ready Zenoh config ``DIR/<identity>.json5`` for ``--zenoh-config``:
 - access control denies by default; it allows only the controller's identity to put on the
   command keys, only the sensors' on the IMU and F/T keys, only the plant on the truth key,
   the plant (sim) or the bridge (rover) on the state keys, only the groundtruth identity on
-  the prism track, every identity on its own ``fault/<identity>`` key only and on its
-  services' ``alive/`` keys, and every identity of this CA to read (the logger and the
+  the prism track, every identity on its own ``fault/<identity>`` key only and its own
+  token ``alive/<identity>`` only, and every identity of this CA to read (the logger and the
   ground station among them). A subject is a certificate common name AND a login of the
   same name, so a stolen password without the key (or the reverse) gives nothing;
 - the router never waits for a slow reader: every put it forwards is sent with congestion
@@ -65,9 +65,10 @@ class Identity:
     """One login of the secured bus: who it is, what it may put, where it connects from.
 
     ``puts``: the :class:`~schemas.keys.Keys` properties (key names) it may put on besides
-    its own fault key ``fault/<name>``; ``services``: the services that run under it (their
-    ``alive/<s>`` tokens are its; their faults go on ``fault/<name>``, services.bus);
-    ``remote``: it connects from the ground station (to the router's external endpoint).
+    its own fault key ``fault/<name>``; ``services``: the commands that run under it when
+    they are not its name (each holds the token ``alive/<name>`` and puts its faults on
+    ``fault/<name>``, services.bus); ``remote``: it connects from the ground station (to the
+    router's external endpoint).
     """
 
     name: str
@@ -75,10 +76,6 @@ class Identity:
     puts: tuple[str, ...] = ()
     services: tuple[str, ...] = ()
     remote: bool = False
-
-    @property
-    def own_services(self) -> tuple[str, ...]:
-        return self.services or (self.name,)
 
 
 IDENTITIES: dict[str, Identity] = {i.name: i for i in (
@@ -91,7 +88,7 @@ IDENTITIES: dict[str, Identity] = {i.name: i for i in (
     Identity("foxglove", "rover foxglove on the rover (the live Foxglove connection): reads only"),
     Identity("ground", "the ground station's rover logger, rover viz and rover tare: reads, "
              "and puts only tare requests", ("sensors_tare",),
-             services=("ground", "logger", "viz", "tare"), remote=True),
+             services=("logger", "viz", "tare"), remote=True),
     Identity("groundtruth", "the total station's rover groundtruth at the ground station",
              ("groundtruth_prism",), remote=True),
 )}
@@ -140,7 +137,8 @@ def access_control(keys: Keys = Keys(), identities: dict[str, Identity] = IDENTI
     puts, liveliness tokens, replies and subscriber declarations delivered to it (egress:
     without the last, a publisher never learns of the subscribers); it may put only on its
     ``puts`` and its own fault key (``fault/<name>``: never in another's name), and declare
-    only its services' liveliness tokens.
+    only its own liveliness token ``alive/<name>`` (never another's: the ground's logger
+    cannot pose as the rover's, nor any identity as the router).
     """
     rules = [
         {"id": "read", "permission": "allow", "flows": ["ingress"],
@@ -152,13 +150,12 @@ def access_control(keys: Keys = Keys(), identities: dict[str, Identity] = IDENTI
     ]
     subjects, policies = [], []
     for ident in identities.values():
-        services = ident.own_services
         rules.append({"id": f"put-{ident.name}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put"],
                       "key_exprs": [*(getattr(keys, k) for k in ident.puts), keys.fault(ident.name)]})
         rules.append({"id": f"alive-{ident.name}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["liveliness_token"],
-                      "key_exprs": [keys.alive(s) for s in services]})
+                      "key_exprs": [keys.alive(ident.name)]})
         # a certificate of this CA with this common name AND the login of the same name
         subjects.append({"id": ident.name, "cert_common_names": [ident.name], "usernames": [ident.name]})
         policies.append({"id": ident.name, "subjects": [ident.name],
@@ -380,7 +377,7 @@ def main(args: argparse.Namespace) -> int:
     for name in names:
         ident = IDENTITIES[name]
         where = result.remote_endpoint if ident.remote else result.rover_endpoint
-        command = "logger|viz|tare" if name == "ground" else name
+        command = "|".join(ident.services) or name
         print(f"  rover {command} --zenoh-config {result.configs[name]}   ({ident.what}; connects to {where})")
     print("  ca-key.pem signs certificates: keep it off the rover; *-key.pem and *.json5 hold "
           "secrets (mode 0600); see docs/security.md")

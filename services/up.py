@@ -122,11 +122,12 @@ def service_commands(endpoint: str, scenario: str, mode: str, controller: str,
     run from a RunRequest: the logger has no file of its own (``mcap`` unused). ``zenoh_dir``:
     each service on its identity's config there (`rover keys init --for sim`).
     """
-    bus = ["--connect", endpoint] + (["--rover-id", rover_id] if rover_id != "ex1" else [])
+    rover_ids = ["--rover-id", rover_id] if rover_id != "ex1" else []
+    bus = ["--connect", endpoint, *rover_ids]
     speed = [] if v_ref is None else ["--v-ref", str(v_ref)]
     distance = [] if distance_m is None else ["--distance", str(distance_m)]
     commands = {
-        "router": ["router", "--listen", endpoint],
+        "router": ["router", "--listen", endpoint, *rover_ids],
         "logger": ["logger", *(["--serve"] if serve else ["--out", mcap]),
                    *(["--run", run_name] if run_name else []), "--rover", rover, *bus],
         "sensors": ["sensors", "--backend", "sim", "--seed", str(seed), "--rover", rover, *bus],

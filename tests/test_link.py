@@ -110,8 +110,8 @@ def msgspec_encode(message) -> bytes:
 
 
 # -- the logger over the bus ------------------------------------------------------------------
-def _router(procs, endpoint: str):
-    proc = procs.start("router", "--listen", endpoint)
+def _router(procs, endpoint: str, *extra: str):
+    proc = procs.start("router", "--listen", endpoint, *extra)
     port = int(endpoint.rsplit(":", 1)[1])
     assert wait_until(lambda: accepts(port), timeout=10), "router did not come up"
     return proc
@@ -122,15 +122,18 @@ def test_the_logger_faults_while_the_link_is_down_and_counts_every_message_lost(
     while it is gone the logger's ``log_hole`` fault is active (in its own file: nobody else
     can hear it), when the stream is back the count, then the fault clears; the count in
     the file's ``rover.holes`` record (read with the mcap library), in the summary line and
-    in `rover log info` is exactly the number of sent messages missing from the file."""
+    in `rover log info` is exactly the number of sent messages missing from the file. On a
+    rover other than ex1: the router's token is the rover's (`rover router --rover-id`)."""
+    keys = Keys("mars2")
+    rover = ("--rover-id", keys.rover_id)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = _router(procs, endpoint)
+    router = _router(procs, endpoint, *rover)
     out = tmp_path / "holes.mcap"
-    logger = procs.start("logger", "--out", str(out), "--connect", endpoint)
+    logger = procs.start("logger", "--out", str(out), "--connect", endpoint, *rover)
     sent = 0
-    with Bus(BusConfig(connect=[endpoint]), "sensors") as bus:
+    with Bus(BusConfig(connect=[endpoint], rover_id=keys.rover_id), "sensors") as bus:
         wait_alive(bus, {"logger", "router"})
-        pub = bus.publisher(KEYS.imu, reliable_block=True)
+        pub = bus.publisher(keys.imu, reliable_block=True)
 
         def stream(n: int) -> None:
             nonlocal sent
@@ -142,14 +145,14 @@ def test_the_logger_faults_while_the_link_is_down_and_counts_every_message_lost(
         stream(100)
         procs.stop(router, signal.SIGKILL)
         stream(100)  # into the void
-        router = _router(procs, endpoint)
+        router = _router(procs, endpoint, *rover)
         wait_alive(bus, {"logger", "router"})
         stream(100)
         time.sleep(0.5)
     assert procs.stop(logger) == 0, procs.output(logger)
     from services.logger.mcaplog import read_log
     got = list(read_log(out))
-    seqs = {m.message.seq for m in got if m.key == KEYS.imu}
+    seqs = {m.message.seq for m in got if m.key == keys.imu}
     missing = sent - len(seqs)
     assert 50 <= missing < sent and max(seqs) == sent - 1
     hole = [m.message for m in got if isinstance(m.message, Fault) and m.message.code == HOLE_CODE]
@@ -159,11 +162,11 @@ def test_the_logger_faults_while_the_link_is_down_and_counts_every_message_lost(
     assert f"lost in holes {missing})" in procs.output(logger)
     with open(out, "rb") as f:
         meta = {r.name: dict(r.metadata) for r in make_reader(f).iter_metadata()}
-    assert meta["rover.holes"][KEYS.imu] == meta["rover.holes"]["total"] == str(missing)
+    assert meta["rover.holes"][keys.imu] == meta["rover.holes"]["total"] == str(missing)
     assert meta["rover.logger"]["holes_lost"] == str(missing)
     info = subprocess.run([sys.executable, "-m", "services.cli", "log", "info", str(out)], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
-    assert f"{KEYS.imu}={missing}" in info.stdout and f"LOST: {missing} messages missing" in info.stdout
+    assert f"{keys.imu}={missing}" in info.stdout and f"LOST: {missing} messages missing" in info.stdout
 
 
 def test_a_drop_message_is_not_lost_at_its_source_while_its_link_drains_slowly(procs):
@@ -310,6 +313,9 @@ def test_every_router_of_the_stack_forwards_with_drop_and_the_ground_view_spares
         assert json.loads(cfg.get_json("transport/link/tx/queue/size/data")) == TX_QUEUE["size"]["data"]
         assert json.loads(cfg.get_json("transport/link/tx/queue/congestion_control/drop/wait_before_drop")) \
             == TX_QUEUE["congestion_control"]["drop"]["wait_before_drop"]
+    ground = zenoh.Config.from_file(str(ROOT / "configs" / "zenoh" / "ground-station.json5"))
+    for cfg in (shipped, ground):  # a frozen or unreachable session is closed after about 1 s
+        assert json.loads(cfg.get_json("transport/link/tx/lease")) == 1000
     [view] = ground_view("wlan0", 10.0)
     assert view["interfaces"] == ["wlan0"] and view["flows"] == ["egress"]
     assert all("/fault" not in r["key_expr"] and "/alive" not in r["key_expr"] for r in view["rules"])

@@ -169,8 +169,10 @@ def test_the_access_rules_deny_by_default_and_give_each_key_one_writer():
         one = _puts(access_control(identities={n: IDENTITIES[n] for n in TARGETS[target]}))
         assert sorted(who for who, keys in one.items() if "rover/ex1/state/wheels" in keys) == [state_writer]
         assert any("rover/ex1/truth" in keys for keys in one.values()) == (target == "sim")
-    for name in IDENTITIES:  # faults in its own name only
+    for name in IDENTITIES:  # faults in its own name only, and its own token only
         assert sorted(k for k in puts[name] if "/fault/" in k) == [f"rover/ex1/fault/{name}"]
+        assert {k for r in acl["rules"] if "liveliness_token" in r["messages"] and r["flows"] == ["ingress"]
+                and r["id"] == f"alive-{name}" for k in r["key_exprs"]} == {f"rover/ex1/alive/{name}"}
     every = {k for keys in puts.values() for k in keys}
     assert all(k.startswith("rover/ex1/") and "**" not in k for k in every)
     other = access_control(Keys("mars2"))  # the rules are for one rover id
@@ -380,6 +382,34 @@ def test_the_prism_track_comes_from_the_groundtruth_identity_and_faults_only_in_
         time.sleep(0.5)
     assert len(got["prism"]) == 20  # the groundtruth identity's only
     assert got["faults"] == [("rover/ex1/fault/ground", "logger")]
+
+
+def test_each_identity_holds_only_its_own_token_and_the_router_refuses_the_others(secured_sim_router):
+    """A liveliness watcher on the secured router sees the ground's services under their
+    identity's token (alive/ground), and never the tokens the ground (alive/logger,
+    alive/viz, alive/plant) or the controller (alive/sensors) declare in another's name: the
+    plant waits for alive/logger, and a ground that could hold it would start a run with no
+    logger on the rover."""
+    keys = secured_sim_router
+    seen: set[str] = set()
+    with Bus(BusConfig(zenoh_config=str(keys.configs["logger"])), "watch") as watcher:
+        watcher.watch_alive(lambda name, up: seen.add(name) if up else None)
+        sessions = [zenoh.open(zenoh.Config.from_file(str(keys.configs[who]))) for who in ("ground", "controller")]
+        try:
+            ground, controller = sessions
+            tokens = [ground.liveliness().declare_token(watcher.keys.alive(name)) for name in ("logger", "viz", "plant")]
+            tokens.append(controller.liveliness().declare_token(watcher.keys.alive("sensors")))
+            with Bus(BusConfig(zenoh_config=str(keys.configs["ground"])), "logger") as ground_logger:
+                ground_logger.alive()
+                assert ground_logger.token_key == "rover/ex1/alive/ground"
+                assert wait_until(lambda: "ground" in seen, timeout=10), seen
+                time.sleep(0.5)  # the refused tokens would have come by now
+            for token in tokens:
+                token.undeclare()
+        finally:
+            for session in sessions:
+                session.close()
+    assert seen == {"router", "ground"}
 
 
 def test_rover_up_runs_the_whole_simulation_on_the_secured_configs(sim_keys, tmp_path):

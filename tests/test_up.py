@@ -174,6 +174,12 @@ def test_a_clean_realtime_run_ends_without_a_fault(tmp_path):
         result.stdout
     # the hint opens the file on a port other than the live stream's
     assert f"rerun --port {int(grpc) + 1} {tmp_path / 'runs' / 't' / 'run.rrd'}" in result.stdout
+    # every service said goodbye before its token went: the router lost no peer, to the end of
+    # the log (the logger stops after every service but the router)
+    from services.logger.mcaplog import read_log
+    from services.peers import LEAVING_CODE, PEER_LOST_CODE
+    codes = [m.message.code for m in read_log(tmp_path / "runs" / "t" / "run.mcap") if m.key.split("/")[2] == "fault"]
+    assert PEER_LOST_CODE not in codes and codes.count(LEAVING_CODE) >= 5, codes  # plant .. viz
 
 
 def test_a_killed_rover_up_takes_its_services_with_it(rover_up):
