@@ -272,11 +272,19 @@ class Bus:
         session (idempotent)."""
         if self._session is None:
             return
-        if leaving:
-            self._goodbye()
+        token = self._token
         for entity in reversed(self._closables):  # no more samples, so no more faults from them
+            if entity is not token:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+        self._closables = [token] if token is not None else []
+        if leaving:  # after its own subscriptions went: a service does not hear its own goodbye
+            self._goodbye()
+        if token is not None:
             try:
-                entity.undeclare()
+                token.undeclare()
             except zenoh.ZError:
                 pass
         self._closables.clear()
