@@ -24,13 +24,18 @@ import zenoh
 from schemas.keys import Keys
 from schemas.messages import Fault, rejection
 from services.config import ConfigError, config_path
+from services.peers import LEAVING_CODE, PEER_LOST_CODE, Peers
 
 __all__ = [
     "BusConfig", "Bus", "Publisher", "add_bus_args", "bus_config_from_args",
     "BusError", "run_router", "wait_for_stop", "stop_on_signals", "DEFAULT_ROUTER",
     "MAX_MESSAGE_BYTES", "SIZE_CAP_SETTINGS", "size_cap_filter", "router_qos", "ground_view",
-    "IDENTITY_METADATA", "ROUTER_TX_QUEUE",
+    "IDENTITY_METADATA", "TX_QUEUE",
 ]
+
+# zenoh's own log, only when asked: RUST_LOG=zenoh_transport::common::pipeline=trace rover up
+# shows every message a session drops, in the log of the process that dropped it
+zenoh.try_init_log_from_env()
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 FAULT_REPORT_INTERVAL_S = 0.05  # at most one fault message per code per interval [s]
@@ -62,21 +67,26 @@ def router_qos() -> list[dict]:
     router's thread that forwards the rover's loop never waits for it (zenoh holds a BLOCK
     message up to ``block/wait_before_close``, 5 s, for a full queue, and with it every
     message behind it from that publisher: the issue-22 stalls of 0.25 s to 11 s). A live
-    reader keeps its queue from filling with :data:`ROUTER_TX_QUEUE`.
+    reader keeps its queue from filling with :data:`TX_QUEUE`.
     """
     return [{"id": "never_block_the_rover", "messages": ["put", "delete"], "flows": ["egress"],
              "key_exprs": ["rover/**"], "overwrite": {"congestion_control": "drop"}}]
 
 
-# The router's transmit queue toward each reader (``transport/link/tx/queue``): 16 batches per
-# data priority (zenoh's most; 2 by default) and a message waits up to 10 ms for a free one
-# before it is dropped (1 ms by default). Measured here on 2 loaded cores (load 15), 1,400
-# msg/s through a router with DROP: the default queue lost 1.5 % (84 of 5,530) at a live
+# Every session's transmit queue (``transport/link/tx/queue``; the router's toward each
+# reader, each service's toward the router): 16 batches per data priority (zenoh's most; 2 by
+# default) and a message of congestion control DROP waits up to 10 ms for a free one before it
+# is dropped (1 ms by default). A service's queue: zenoh's default dropped state/wheels at the
+# realtime plant itself, a put now and then (1-7 in a 10 m `rover up`, zenoh's pipeline trace:
+# "dropped because it's over the deadline" in the plant alone, none at the router), whenever
+# its transmit thread was not scheduled within 1 ms while its two batches were taken by the
+# express truth. A router's queue toward a reader, measured here on 2 loaded cores (load 15),
+# 1,400 msg/s through a router with DROP: the default queue lost 1.5 % (84 of 5,530) at a live
 # reader on loopback, this one 0 of 4,382; beside a frozen reader (5 kB messages) the live
-# reader's longest gap was 30 ms with this queue, 5.0 s with BLOCK (zenoh drops at once
-# while a queue stays full, so the 10 ms are spent once per congestion, not per message).
-ROUTER_TX_QUEUE = {"size": {"data_high": 16, "data": 16, "data_low": 16},
-                   "congestion_control": {"drop": {"wait_before_drop": 10_000}}}
+# reader's longest gap was 30 ms with this queue, 5.0 s with BLOCK (zenoh drops at once while
+# a queue stays full, so the 10 ms are spent once per congestion, not per message).
+TX_QUEUE = {"size": {"data_high": 16, "data": 16, "data_low": 16},
+            "congestion_control": {"drop": {"wait_before_drop": 10_000}}}
 
 
 def ground_view(interface: str, rate_hz: float, rover_id: str = "ex1") -> list[dict]:
@@ -137,10 +147,11 @@ class BusConfig(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
         file_mode = json.loads(cfg.get_json("mode"))  # None: the file does not say
         mode = self.mode or file_mode or "client"
         cfg.insert_json5("mode", json.dumps(mode))
-        if mode == "router" and not self.zenoh_config:
-            cfg.insert_json5("qos/network", json.dumps(router_qos()))
-            for name, value in ROUTER_TX_QUEUE.items():
+        if not self.zenoh_config:
+            for name, value in TX_QUEUE.items():
                 cfg.insert_json5(f"transport/link/tx/queue/{name}", json.dumps(value))
+            if mode == "router":
+                cfg.insert_json5("qos/network", json.dumps(router_qos()))
         if self.ground_view:
             cfg.insert_json5("downsampling", json.dumps(ground_view(*self.ground_view, self.rover_id)))
         connect = self.connect
@@ -243,23 +254,37 @@ class Bus:
         self.identity = metadata.get(IDENTITY_METADATA) if isinstance(metadata, dict) else None
         # faults go out in the name of the identity (fault/ground for the ground's logger),
         # the service's own name without one
-        self._fault_pub = Publisher(self._session.declare_publisher(self.keys.fault(self.identity or service)))
+        # BLOCK: a fault (or a goodbye) is rare and never dropped at its source
+        self._fault_pub = Publisher(self._session.declare_publisher(
+            self.keys.fault(self.identity or service), congestion_control=zenoh.CongestionControl.BLOCK))
         self._fault_seq = 0
 
     # -- lifecycle -----------------------------------------------------------------------
     def __enter__(self) -> "Bus":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # a service that stops says goodbye; one that dies of an error vanishes (peer_lost)
+        self.close(leaving=exc_type is None or issubclass(exc_type, (KeyboardInterrupt, SystemExit)))
 
-    def close(self) -> None:
-        """Undeclare everything and close the session (idempotent)."""
+    def close(self, leaving: bool = True) -> None:
+        """Say goodbye (``leaving``, services.peers), undeclare everything and close the
+        session (idempotent)."""
         if self._session is None:
             return
+        token = self._token
         for entity in reversed(self._closables):  # no more samples, so no more faults from them
+            if entity is not token:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+        self._closables = [token] if token is not None else []
+        if leaving:  # after its own subscriptions went: a service does not hear its own goodbye
+            self._goodbye()
+        if token is not None:
             try:
-                entity.undeclare()
+                token.undeclare()
             except zenoh.ZError:
                 pass
         self._closables.clear()
@@ -285,17 +310,31 @@ class Bus:
         self._closables.append(pub)
         return Publisher(pub)
 
+    @property
+    def token_key(self) -> str:
+        """This session's liveliness token: ``rover/<id>/alive/<identity>``, or
+        ``alive/<service>`` without an identity (the only token the router lets it hold)."""
+        return self.keys.alive(self.identity or self.service)
+
     def alive(self, up: bool = True) -> None:
-        """Declare this service's liveliness token ``rover/<id>/alive/<service>``; with
-        ``up`` False, undeclare it (the service's work is done: the simulated plant at the
+        """Declare this service's liveliness token (:attr:`token_key`); with ``up`` False,
+        say goodbye and undeclare it (the service's work is done: the simulated plant at the
         end of its run, so that the controller expects its IMU stream to end)."""
         if up:
-            self._token = self._session.liveliness().declare_token(self.keys.alive(self.service))
+            self._token = self._session.liveliness().declare_token(self.token_key)
             self._closables.append(self._token)
         elif self._token is not None:
+            self._goodbye()
             self._closables.remove(self._token)
             self._token.undeclare()
             self._token = None
+
+    def _goodbye(self) -> None:
+        """Before the token goes on purpose: a ``leaving`` event naming it, so that the
+        router's watch (services.peers) knows it for no fault."""
+        if self._token is not None:
+            self.fault(LEAVING_CODE, f"{self.service} stops: its token goes on purpose", self.token_key,
+                       count=0, active=False, force=True)
 
     def fault(self, code: str, reason: str, key: str = "", count: int = 1,
               active: bool = True, stamp_ns: int | None = None, force: bool = False) -> None:
@@ -424,20 +463,35 @@ def wait_for_stop(stop: threading.Event | None = None, poll_s: float = 0.2) -> t
     return stop
 
 
+PEER_CHECK_S = 0.1  # how often the router judges the tokens that went (services.peers) [s]
+
+
 def run_router(listen: list[str], zenoh_config: str | None = None,
                stop: threading.Event | None = None,
-               ground_view: tuple[str, float] | None = None) -> None:
+               ground_view: tuple[str, float] | None = None, rover_id: str = "ex1") -> None:
     """Run a Zenoh router in this process until SIGINT/SIGTERM; ``ground_view``:
-    (interface, Hz) downsamples the rover's streams toward the ground."""
+    (interface, Hz) downsamples the rover's streams toward the ground.
+
+    It holds ``rover/<rover_id>/alive/router`` (the logger's sign that its link is up) and
+    watches the rover's tokens: one that goes without a goodbye is a ``peer_lost`` fault on
+    ``fault/router`` naming it (``key`` its token), cleared once every lost peer is back
+    (services.peers)."""
     config = BusConfig(mode="router", listen=listen or None, zenoh_config=zenoh_config,
-                       ground_view=ground_view)
+                       ground_view=ground_view, rover_id=rover_id)
     stop = stop or stop_on_signals()
+    peers = Peers()
     with Bus(config, "router") as bus:
+        bus.watch_alive(lambda name, up: peers.token(name, up, time.monotonic()))
+        bus.subscribe(bus.keys.fault_all, Fault, lambda fault, key: fault.code == LEAVING_CODE
+                      and peers.leaving(fault.key.rsplit("/", 1)[-1], time.monotonic()))
         bus.alive()
         endpoints = json.loads(config.zenoh().get_json("listen/endpoints"))  # flags or file
         if isinstance(endpoints, dict):  # a file's per-mode form, or zenoh's default
             endpoints = endpoints.get("router", [])
-        print(f"router listening on {', '.join(endpoints) or 'zenoh defaults'}"
+        print(f"router listening on {', '.join(endpoints) or 'zenoh defaults'} for rover {rover_id}"
               + (f"; the ground view out of {ground_view[0]} at {ground_view[1]:g} Hz" if ground_view else ""),
               flush=True)
-        wait_for_stop(stop)
+        while not stop.wait(PEER_CHECK_S):
+            for report in peers.tick(time.monotonic()):
+                bus.fault(PEER_LOST_CODE, report.reason, bus.keys.alive(report.name), count=report.count,
+                          active=report.active, force=True)
