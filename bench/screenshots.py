@@ -77,7 +77,7 @@ def wait_http(url: str, timeout_s: float) -> None:
 
 
 async def capture(debug_port: int, url: str, out: Path, wait_s: float, width: int, height: int,
-                  at_fraction: float | None) -> None:
+                  at_fraction: float | None, load_s: float = LOAD_S) -> None:
     with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list") as r:
         page = next(t for t in json.load(r) if t["type"] == "page")
     async with websockets.connect(page["webSocketDebuggerUrl"], max_size=None) as ws:
@@ -108,7 +108,7 @@ async def capture(debug_port: int, url: str, out: Path, wait_s: float, width: in
         while time.monotonic() - started < wait_s:
             await asyncio.sleep(SETTLE_S)
             shot = (await call("Page.captureScreenshot", format="png"))["data"]
-            if shot == last and streaming and time.monotonic() - streaming[0] > LOAD_S:
+            if shot == last and streaming and time.monotonic() - streaming[0] > load_s:
                 break
             last = shot
         if at_fraction is not None:  # click on the time bar, then let the views redraw
@@ -130,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, help="the recording's length [s] (with --at)")
     parser.add_argument("--wait", type=float, default=600.0,
                         help="the longest to wait for the page to load and settle [s]")
+    parser.add_argument("--min-load", type=float, default=LOAD_S,
+                        help=f"never settled sooner than this after the viewer began streaming [s] (default {LOAD_S:g})")
     parser.add_argument("--size", default="1920x1080")
     parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     args = parser.parse_args(argv)
@@ -156,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not args.duration:
                     parser.error("--at needs --duration (the recording's length in sim time)")
                 fraction = min(max(args.at / args.duration, 0.0), 1.0)
-            asyncio.run(capture(debug, url, Path(args.png), args.wait, width, height, fraction))
+            asyncio.run(capture(debug, url, Path(args.png), args.wait, width, height, fraction, args.min_load))
         finally:
             for proc in reversed(procs):  # each with its children, by its process group
                 stop_group(proc)

@@ -110,7 +110,8 @@ def service_commands(endpoint: str, scenario: str, mode: str, controller: str,
                      grpc_port: int | None = None, rover_id: str = "ex1",
                      rover: str = "rovers/ex1.toml", distance_m: float | None = None,
                      run_name: str | None = None, foxglove_port: int | None = None,
-                     serve: bool = False, zenoh_dir: str | None = None) -> dict[str, list[str]]:
+                     serve: bool = False, zenoh_dir: str | None = None,
+                     viewer: str | None = None) -> dict[str, list[str]]:
     """The `rover ...` argument lists of every service of one simulated run.
 
     Every service that knows the rover is given the same rover file; v_ref (None: the
@@ -120,7 +121,8 @@ def service_commands(endpoint: str, scenario: str, mode: str, controller: str,
     the same commands (with the router reached by its service name). With ``serve`` (a
     campaign's lane, services.runs) the logger and the lockstep plant stay up and take each
     run from a RunRequest: the logger has no file of its own (``mcap`` unused). ``zenoh_dir``:
-    each service on its identity's config there (`rover keys init --for sim`).
+    each service on its identity's config there (`rover keys init --for sim`). ``viewer``: viz
+    pushes to that running Rerun viewer's URL instead of serving ``grpc_port``.
     """
     bus = ["--connect", endpoint] + (["--rover-id", rover_id] if rover_id != "ex1" else [])
     speed = [] if v_ref is None else ["--v-ref", str(v_ref)]
@@ -146,8 +148,9 @@ def service_commands(endpoint: str, scenario: str, mode: str, controller: str,
         commands["controller"] += ["--imu-timeout-s", "5"]
         if serve:
             commands["plant"] += ["--serve"]
-    if rrd or grpc_port:
-        commands["viz"] = ["viz", *(["--port", str(grpc_port)] if grpc_port else ["--no-grpc"]),
+    if rrd or grpc_port or viewer:
+        live = ["--viewer", viewer] if viewer else ["--port", str(grpc_port)] if grpc_port else ["--no-grpc"]
+        commands["viz"] = ["viz", *live,
                            *(["--rrd", rrd] if rrd else []), "--rover", rover, "--scenario", scenario,
                            "--mode", mode, *speed, *bus]  # the plant's mode: a lockstep run is drawn whole
         if mode == "lockstep":  # a peer too: the router drops what a slow reader cannot take (issue 22)
@@ -340,6 +343,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="router port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--grpc-port", type=int, default=9876,
                         help="Rerun gRPC port for the live viewer (0: no live stream)")
+    parser.add_argument("--viewer", metavar="URL",
+                        help="push the live stream to this running Rerun viewer (e.g. `rerun --serve-web --bind "
+                             "127.0.0.1`: rerun+http://127.0.0.1:9876/proxy) instead of serving --grpc-port")
     parser.add_argument("--no-viz", action="store_true", help="no Rerun stream and no .rrd file")
     parser.add_argument("--foxglove", action="store_true",
                         help="serve the run live to Foxglove (rover foxglove, ws://127.0.0.1:FOXGLOVE_PORT)")
@@ -384,7 +390,7 @@ def main(args: argparse.Namespace) -> int:
     if args.port:  # else our router fails and the services join another's bus
         _check_free(args.port, "--port", "another router may be running there (omit --port to "
                     "use a free one)")
-    if not args.no_viz and args.grpc_port:
+    if not args.no_viz and args.grpc_port and not args.viewer:
         _check_free(args.grpc_port, "--grpc-port", "another `rover up` or a Rerun viewer serving "
                     "there? (--grpc-port 0: only the .rrd; --no-viz: neither)")
     if args.foxglove:
@@ -403,12 +409,12 @@ def main(args: argparse.Namespace) -> int:
     endpoint = secured or f"tcp/127.0.0.1:{port}"
     mcap = run_dir / "run.mcap"
     rrd = None if args.no_viz else str(run_dir / "run.rrd")
-    grpc = None if args.no_viz or not args.grpc_port else args.grpc_port
+    grpc = None if args.no_viz or not args.grpc_port or args.viewer else args.grpc_port
     commands = service_commands(endpoint, args.scenario, args.mode, args.controller, args.v_ref,
                                 seed, str(mcap), rrd, grpc, rover=plan.rover_file,
                                 distance_m=args.distance_m, run_name=run_dir.name,
                                 foxglove_port=args.foxglove_port if args.foxglove else None,
-                                zenoh_dir=args.zenoh_config)
+                                zenoh_dir=args.zenoh_config, viewer=None if args.no_viz else args.viewer)
     interrupted = Interrupt()
     interrupted.install()
     stack = Stack(commands, run_dir, interrupted)

@@ -24,7 +24,7 @@ from services.config import CONFIG_DIR  # noqa: E402
 from services.logger.mcaplog import LogWriter  # noqa: E402
 from services.rover import Rover, load_rover  # noqa: E402
 from services.viz.view import RerunView  # noqa: E402
-from tests.conftest import ROOT, free_port, wait_alive  # noqa: E402
+from tests.conftest import ROOT, accepts, free_port, wait_alive  # noqa: E402
 
 KEYS = Keys()
 EX1_FILE = CONFIG_DIR / "rovers" / "ex1.toml"
@@ -271,6 +271,51 @@ def test_viz_streams_the_bus_to_grpc_and_rrd(tmp_path, procs, router, bus, name)
     assert_draws_the_rover(rrd, rover)
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the viewer's file, read while it writes
+def test_viz_pushes_to_a_viewer_started_before_the_run(tmp_path, procs, router, bus):
+    """Issue 27: a page opened before `rover up` never retried (viz's own gRPC server was not up
+    yet). A viewer started first (here Rerun's own proxy, `rerun --serve-grpc`, the server that
+    `rerun --serve-web` runs for its page) gets the run when viz pushes to it (`--viewer URL`,
+    as `rover up --viewer` passes it): a viewer of that proxy (Rerun's CLI, saving what it gets)
+    receives every status viz drew."""
+    import os
+    import signal
+
+    env = {**os.environ, "RERUN_TELEMETRY": "0", "TELEMETRY_ENABLED": "false"}
+    proxy_port = free_port()
+    url = f"rerun+http://127.0.0.1:{proxy_port}/proxy"
+    rerun_cli = [sys.executable, "-m", "rerun", "--bind", "127.0.0.1"]
+    servers = [subprocess.Popen([*rerun_cli, "--serve-grpc", "--port", str(proxy_port)], env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)]
+    try:
+        while not accepts(proxy_port):
+            assert servers[0].poll() is None, "rerun --serve-grpc ended"
+            time.sleep(0.1)
+        n = 40
+        viz = procs.start("viz", "--viewer", url, "--max-rate", "0", "--mode", "lockstep", "--connect", router)
+        wait_alive(bus, {"viz"})
+        publish(bus, viz_stream(n))
+        time.sleep(1.0)
+        assert procs.stop(viz, timeout=120) == 0, procs.output(viz)
+        assert f"the viewer at {url}" in procs.output(viz)
+        got = tmp_path / "got.rrd"  # a viewer connecting now: the proxy keeps the run for it
+        servers.append(subprocess.Popen([*rerun_cli, "--port", str(free_port()), url, "--save", str(got)], env=env,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+        heading: list = []
+        while len(heading) < n and servers[1].poll() is None:  # until it has all (or the test's timeout)
+            time.sleep(0.5)
+            try:
+                heading = rows(got, "/plots/heading")
+            except Exception:  # not written yet, or mid-chunk
+                pass
+        assert sorted(round(r["sim_time"] * 1e9) for r in heading) == sorted(
+            m.stamp_ns for _, m in viz_stream(n) if isinstance(m, ControllerStatus))
+    finally:
+        for server in servers:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait()
+
+
 @pytest.mark.parametrize("mode", ["realtime", "lockstep"])
 def test_rover_up_gives_viz_the_plants_mode(mode):
     """The viewer's policy follows the plant's mode (a lockstep run is never thinned), never the
@@ -282,6 +327,9 @@ def test_rover_up_gives_viz_the_plants_mode(mode):
     for name in ("plant", "viz"):
         argv = commands[name]
         assert argv[argv.index("--mode") + 1] == mode, name
+    pushed = service_commands("tcp/127.0.0.1:1", "scenarios/paper.toml", mode, "decel", None, 0, "r.mcap", "r.rrd",
+                              9876, viewer="rerun+http://127.0.0.1:9/proxy")["viz"]  # rover up --viewer
+    assert pushed[pushed.index("--viewer") + 1] == "rerun+http://127.0.0.1:9/proxy" and "--port" not in pushed
 
 
 def test_viz_exits_naming_the_port_when_the_grpc_port_is_taken(tmp_path, router):
@@ -327,11 +375,35 @@ def test_the_blueprint_follows_the_rover_shows_the_whole_path_and_collapses_the_
         legend = plot["PlotLegend"]
         assert legend["PlotLegend:corner"] == [2]  # right top, in the room past the cursor ...
         assert plot["TimeAxis"]["TimeAxis:view_range"] == [{"start": None, "end": int(v.TIME_MARGIN_S * 1e9)}]
-        single = origin in ("plots/u", "plots/lateral")
-        assert legend["PlotLegend:visible"] == [not single], origin  # ... and none on a single line
+        single = origin in ("plots/u", "plots/lateral", "plots/flags")
+        assert legend["PlotLegend:visible"] == [not single], origin  # ... none on a line or on the lanes
     assert [name for name, view in views.items() if view["origin"] == "plots/heading"] == [v.SERIES["plots/heading"]]
     assert "guidance" in v.SERIES["plots/heading"]  # why it differs from the summary's on a curved path
     assert [name for name, view in views.items() if view["origin"] == "plots/sinkage"] == ["sinkage [mm]"]
+
+
+@pytest.mark.parametrize("name, start_error_deg", [("paper", 0.0), ("heading-error", 20.0)])
+def test_the_heading_plot_shows_the_deadband_inside_its_range_and_the_start_error(tmp_path, name, start_error_deg):
+    """Issue 27: with an automatic y range the +-theta_db lines were the heading plot's edges. The
+    blueprint of `rover replay --rrd --scenario` fixes the range: the deadband (the controller
+    file's theta_db) a third of the way in, and the scenario's start heading error inside it."""
+    import math
+    import tomllib
+
+    theta_db = math.degrees(tomllib.loads((CONFIG_DIR / "controller.toml").read_text())["controller"]["theta_db"])
+    log, rrd = tmp_path / "run.mcap", tmp_path / "run.rrd"
+    write_log(log, list(viz_stream(3)))
+    result = subprocess.run([sys.executable, "-m", "services.cli", "replay", str(log), "--rrd", str(rrd),
+                             "--scenario", f"scenarios/{name}.toml"], cwd=ROOT, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    heading = next(view for view in blueprint_of(rrd)["views"].values() if view["origin"] == "plots/heading")
+    (lo, hi), = heading["ScalarAxis"]["ScalarAxis:range"]
+    assert lo == -hi
+    assert hi >= 3 * theta_db - 1e-9  # +-theta_db well inside, not on the edges
+    assert hi > start_error_deg + theta_db - 1e-9  # the start's error is drawn, not clipped
+    drawn = rows(rrd, "/plots/heading")
+    assert drawn and all(lo < v < hi for r in drawn for v in r["Scalars:scalars"][:2])  # theta, theta'
 
 
 def test_the_follow_camera_rides_behind_and_above_the_rover_looking_at_it(tmp_path):

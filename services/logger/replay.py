@@ -68,12 +68,16 @@ def replay_to_rrd(path: str | Path, rrd: str | Path, patterns: Iterable[str] | N
                   rover: Rover | str | Path = DEFAULT_ROVER, scenario=None) -> RerunView:
     """Draw the log of ``rover`` (a Rover or its file) into an .rrd file; returns the view
     (its ``counts`` per entity, ``rejected`` the messages that did not fit the rover)."""
+    from services.controller.node import config_for
     from services.viz.node import open_recording
+    from services.viz.view import heading_range
 
     if not isinstance(rover, Rover):
         rover = load_rover(rover)
-    rec = open_recording(str(rrd), None, recording_id=recording_id or Path(path).stem, rover=rover)
-    view = RerunView(rec, rover, max_rate_hz, scenario=scenario)  # scenario: its terrain and path
+    controller = config_for(rover=rover)  # the controller file's theta_db, as `rover viz` draws it
+    rec = open_recording(str(rrd), None, recording_id=recording_id or Path(path).stem, rover=rover,
+                         heading=heading_range(controller, scenario))
+    view = RerunView(rec, rover, max_rate_hz, scenario=scenario, controller=controller)  # scenario: its terrain and path
     for m in read_log(path, patterns):
         if m.message is not None:
             view.log(m.message)

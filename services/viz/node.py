@@ -24,7 +24,10 @@ Watch it live with the viewer that ships in the rerun-sdk wheel::
     rerun --connect rerun+http://127.0.0.1:9876/proxy
 
 (or in a browser: ``rerun --serve-web --bind 127.0.0.1 rerun+http://127.0.0.1:9876/proxy``, then
-the printed URL; add ``&renderer=webgl`` to it on a machine without a GPU). docs/viewer.md.
+the printed URL; add ``&renderer=webgl`` to it on a machine without a GPU). Or start the viewer
+first (``rerun --serve-web --bind 127.0.0.1``, a page open on it) and let viz push to it with
+``--viewer rerun+http://127.0.0.1:9876/proxy``: a page opened before the run shows it.
+docs/viewer.md.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from services.bus import Bus, add_bus_args, bus_config_from_args, wait_for_stop
 from services.logger import fresh_path
 from services.rover import DEFAULT_ROVER, Rover, load_rover
 from services.viz.feed import DEFAULT_MAX_LAG_S, LiveFeed
-from services.viz.view import Decimator, RerunView, blueprint
+from services.viz.view import Decimator, RerunView, blueprint, heading_range
 
 __all__ = ["configure", "main", "open_recording", "check_port", "PortInUse", "viewer_url", "compact",
            "DEFAULT_PORT", "APPLICATION_ID", "MODES"]
@@ -106,14 +109,17 @@ def check_port(bind_ip: str, port: int) -> None:
 
 
 def open_recording(rrd: str | Path | None = None, port: int | None = None, bind_ip: str = "127.0.0.1",
-                   recording_id: str | None = None, rover: Rover | None = None) -> rr.RecordingStream:
-    """A recording streaming to an .rrd file and/or a gRPC server, with the default blueprint
-    (for ``rover``: its name in the 3D view's title).
+                   recording_id: str | None = None, rover: Rover | None = None,
+                   heading: tuple[float, float] | None = None, viewer: str | None = None) -> rr.RecordingStream:
+    """A recording streaming to an .rrd file and/or a gRPC server of its own (``port``) and/or a
+    running viewer or proxy (``viewer``, its ``rerun+http://.../proxy`` URL), with the default
+    blueprint (for ``rover``: its name in the 3D view's title; ``heading``: the heading plot's y
+    range [deg], services.viz.view.heading_range).
 
     Creates the .rrd file's directory; raises PortInUse if the gRPC port is taken.
     """
-    if port is None and not rrd:
-        raise ValueError("nowhere to stream: give a gRPC port and/or an .rrd path")
+    if port is None and not rrd and not viewer:
+        raise ValueError("nowhere to stream: give a gRPC port, a viewer's URL and/or an .rrd path")
     if port is not None:
         check_port(bind_ip, port)
     batcher = None if "RERUN_FLUSH_TICK_SECS" in os.environ else rr.ChunkBatcherConfig(flush_tick=FLUSH_TICK_S)
@@ -121,10 +127,12 @@ def open_recording(rrd: str | Path | None = None, port: int | None = None, bind_
     sinks = []
     if port is not None:
         sinks.append(rr.GrpcServerSink(bind_ip=bind_ip, port=port))
+    if viewer:
+        sinks.append(rr.GrpcSink(url=viewer))
     if rrd:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)  # rr.FileSink does not
         sinks.append(rr.FileSink(str(rrd)))
-    rec.set_sinks(*sinks, default_blueprint=blueprint(rover))
+    rec.set_sinks(*sinks, default_blueprint=blueprint(rover, heading))
     return rec
 
 
@@ -133,7 +141,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=DEFAULT_PORT,
                         help=f"port of the Rerun gRPC server, on --bind (default {DEFAULT_PORT})")
     parser.add_argument("--bind", default="127.0.0.1", help="address of the gRPC server (default 127.0.0.1)")
-    parser.add_argument("--no-grpc", action="store_true", help="no gRPC server (only --rrd)")
+    parser.add_argument("--no-grpc", action="store_true", help="no gRPC server (only --rrd, --viewer)")
+    parser.add_argument("--viewer", metavar="URL",
+                        help="push the recording to this running Rerun viewer or proxy, e.g. `rerun --serve-web "
+                             "--bind 127.0.0.1` at rerun+http://127.0.0.1:9876/proxy: a page open on it before the "
+                             "run shows it (instead of a gRPC server of viz's own)")
     parser.add_argument("--rrd", metavar="PATH", help="also write the recording to this .rrd file")
     parser.add_argument("--max-rate", type=float, default=DEFAULT_MAX_RATE_HZ, metavar="HZ",
                         help=f"draw each stream at most this often in sim time, 0 = all (default {DEFAULT_MAX_RATE_HZ:g})")
@@ -158,7 +170,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    port = None if args.no_grpc else args.port
+    port = None if args.no_grpc or args.viewer else args.port
     config = bus_config_from_args(args)
     rover = load_rover(args.rover)  # a bad rover file: a ConfigError before anything is opened
     from services.controller.node import config_for
@@ -172,7 +184,8 @@ def main(args: argparse.Namespace) -> int:
     rrd = fresh_path(args.rrd) if args.rrd else None  # never over an earlier recording
     try:
         rec = open_recording(rrd, port, args.bind,
-                             args.recording_id or f"{config.rover_id}-{time.strftime('%Y%m%d-%H%M%S')}", rover)
+                             args.recording_id or f"{config.rover_id}-{time.strftime('%Y%m%d-%H%M%S')}", rover,
+                             heading_range(controller, scenario), args.viewer)
     except PortInUse as exc:
         print(f"viz: {exc.strerror}", file=sys.stderr, flush=True)
         return 1
@@ -189,7 +202,7 @@ def main(args: argparse.Namespace) -> int:
                 bus.fault("queue_overflow", f"{overflow} messages not drawn: the queue was full (oldest dropped)",
                           count=overflow, force=final)
 
-        live = port is not None  # only a live stream has a reason to drop: an .rrd alone is drawn whole
+        live = port is not None or bool(args.viewer)  # only a live stream may drop: an .rrd alone is drawn whole
         worker = LiveFeed(view.log, QUEUE_CAPACITY, args.max_lag, "rerun", on_drops=on_drops,
                           realtime=live and args.mode == "realtime",
                           on_error=lambda exc: bus.fault("draw", f"{type(exc).__name__}: {exc}", count=worker.errors))
@@ -206,6 +219,7 @@ def main(args: argparse.Namespace) -> int:
             bus.subscribe(key, type_, enqueue)
         bus.alive()
         where = [f"gRPC {viewer_url(port, args.bind)}"] if port is not None else []
+        where += [f"the viewer at {args.viewer}"] if args.viewer else []
         where += [f"file {rrd}"] if rrd else []
         print(f"viz: drawing {k.root} into {' and '.join(where)}", flush=True)
         if port is not None:

@@ -69,7 +69,8 @@ from services.viz.terrain import Ground, TerrainLayer
 __all__ = ["TIMELINE", "RerunView", "blueprint", "BODY_HEIGHT", "SEGMENT_POINTS", "LINE_LIFT", "LINE_RADIUS",
            "SERIES", "PER_WHEEL", "STEPPED", "HEADING_NOTE", "follow_eye", "look_at", "wheel_colors",
            "wheel_widths", "slip_color", "body_box", "wheel_centers", "grouser_strips", "calls_per_tick",
-           "TICK_ENTITIES", "FLAG_LANES", "overview_height", "Decimator"]
+           "TICK_ENTITIES", "FLAG_LANES", "overview_height", "Decimator", "heading_range",
+           "HEADING_SPAN_DB"]
 
 TIMELINE = "sim_time"
 BODY_HEIGHT = 0.10  # [m]; chosen: drawn, not measured (the rover file gives no body height)
@@ -99,13 +100,13 @@ HEADING_NOTE = ("θ = ψ − ψ_ref(t), the guidance's reference on a path; the 
 
 # time-series view origin -> its title; per-wheel series are its children, named by wheel
 SERIES = {
-    "plots/heading": "heading error θ, θ′ and ±θ_db [deg] (θ against the guidance's ψ_ref)",
+    "plots/heading": "heading error θ, θ′, ±θ_db [deg] (ψ_ref: guidance)",
     "plots/psi": "heading ψ and reference ψ_ref [deg]",
     "plots/u": "proportional input u [m/s]",
     "plots/speed": "rover speed (truth) against v_ref, side commands [m/s]",
     "plots/cmd": "rim speed: commanded (lines) and measured (dots) [m/s]",
     "plots/lateral": "lateral deviation y [m]",
-    "plots/flags": "lanes (raised = set): faults · floor L · floor R · ceiling · controller fault",
+    "plots/flags": "lanes ↓ fault · floor L · floor R · ceiling · ctrl fault",
     "plots/fx": "drawbar pull Fx, F/T sensors [N]",
     "plots/fy": "lateral force Fy, F/T sensors [N]",
     "plots/fz": "normal load Fz, F/T sensors [N]",
@@ -113,6 +114,8 @@ SERIES = {
     "plots/slip_angle": "slip angle [deg]",
     "plots/sinkage": "sinkage [mm]",
 }
+# plots without a legend: a single line, or the lanes (the title names them, top down)
+UNLABELLED = ("plots/u", "plots/lateral", "plots/flags")
 CONTROL_PLOTS = ("plots/heading", "plots/psi", "plots/u", "plots/speed", "plots/cmd", "plots/lateral", "plots/flags")
 WHEEL_PLOTS = ("plots/fx", "plots/fy", "plots/fz", "plots/slip", "plots/slip_angle", "plots/sinkage")
 PER_WHEEL = ("plots/cmd/command", "plots/fx", "plots/fy", "plots/fz", "plots/slip", "plots/slip_angle",
@@ -125,6 +128,10 @@ FLAG_LANES = ("controller fault", "ceiling", "floor R", "floor L")
 FAULT_LANE = len(FLAG_LANES)
 FLAG_HIGH = 0.7
 LEGEND_CORNER = rrb.Corner2D.RightTop
+# The heading plot's fixed y range: +-HEADING_SPAN_DB deadbands, so that the +-theta_db lines
+# sit inside it with the signal around them (an automatic range put them on its edges), or the
+# start's heading error with a deadband to spare, whichever is larger (chosen)
+HEADING_SPAN_DB = 3.0
 TIME_MARGIN_S = 2.0  # the plots' time axis ends this far past the cursor: the legend's room [s]
 
 
@@ -226,20 +233,37 @@ def overview_height(extent, fov_deg: float = OVERVIEW_FOV_DEG, aspect: float = O
     return half / math.tan(math.radians(fov_deg) / 2)
 
 
-def blueprint(rover: Rover | None = None) -> rrb.Blueprint:
+def heading_range(controller, scenario=None) -> tuple[float, float]:
+    """The heading plot's y range [deg] for ``controller`` (its theta_db, psi_ref [rad]) on
+    ``scenario``: +-HEADING_SPAN_DB deadbands, or wider to hold the start's heading error (against
+    the path's heading, or without a path the controller's psi_ref) and a deadband more."""
+    db = controller.theta_db
+    error = 0.0
+    if scenario is not None:
+        path = scenario.path
+        reference = math.radians(path.heading_deg) if path.given else controller.psi_ref
+        error = math.remainder(scenario.start_yaw - reference, 2 * math.pi)
+    half = math.degrees(max(HEADING_SPAN_DB * db, abs(error) + db))
+    return -half, half
+
+
+def blueprint(rover: Rover | None = None, heading: tuple[float, float] | None = None) -> rrb.Blueprint:
     """The layout the viewer opens on: left, a 3D view that follows the rover from behind, under
     it the wheels at the cursor (bars at one scale), the whole path from above and the faults;
     then a column of the controller's plots and one of the wheels' (legends at the top right, in
     the room the time axis leaves past the cursor); the time panel collapsed to its play bar,
-    the other panels hidden."""
+    the other panels hidden. ``heading`` [deg]: the heading plot's fixed y range
+    (``heading_range``; None: automatic)."""
     name = rover.name if rover is not None else "rover"
     position, target = follow_eye(rover) if rover is not None else ((-1.6, 0.9, 1.2), (0.2, 0.0, 0.05))
     time_axis = rrb.TimeAxis(view_range=rrb.TimeRange(
         start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative(seconds=TIME_MARGIN_S)))
 
     def plot(origin: str) -> rrb.TimeSeriesView:
-        legend = rrb.PlotLegend(corner=LEGEND_CORNER, visible=origin not in ("plots/u", "plots/lateral"))
-        return rrb.TimeSeriesView(origin=origin, name=SERIES[origin], plot_legend=legend, axis_x=time_axis)
+        legend = rrb.PlotLegend(corner=LEGEND_CORNER, visible=origin not in UNLABELLED)
+        axis_y = rrb.ScalarAxis(range=heading) if origin == "plots/heading" and heading is not None else None
+        return rrb.TimeSeriesView(origin=origin, name=SERIES[origin], plot_legend=legend, axis_x=time_axis,
+                                  axis_y=axis_y)
 
     follow = rrb.Spatial3DView(
         origin="world", name=f"{name}, followed · wheel colour = slip (colour bar below) · grid 1 m",
