@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import base64
+import contextlib
 import json
 import os
 import shutil
@@ -76,31 +77,46 @@ def wait_http(url: str, timeout_s: float) -> None:
             time.sleep(0.3)
 
 
+class Page:
+    """The browser's page through the DevTools protocol: ``await call(method, **params)``;
+    ``streaming`` holds when (time.monotonic()) the viewer's console said it streams a recording."""
+
+    def __init__(self, ws):
+        self.ws = ws
+        self.streaming: list[float] = []
+        self._ids = iter(range(1, 1 << 30))
+
+    async def call(self, method: str, **params):
+        n = next(self._ids)
+        await self.ws.send(json.dumps({"id": n, "method": method, "params": params}))
+        while True:
+            reply = json.loads(await self.ws.recv())
+            if not self.streaming and reply.get("method") == "Runtime.consoleAPICalled" and \
+                    STREAMING in json.dumps(reply["params"]["args"]):
+                self.streaming.append(time.monotonic())
+            if reply.get("id") == n:
+                if "error" in reply:
+                    raise RuntimeError(f"{method}: {reply['error']}")
+                return reply.get("result", {})
+
+
+@contextlib.asynccontextmanager
+async def open_page(debug_port: int, width: int, height: int):
+    """The browser's (blank) page at ``width`` x ``height``, its console heard (a Page)."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list") as r:
+        target = next(t for t in json.load(r) if t["type"] == "page")
+    async with websockets.connect(target["webSocketDebuggerUrl"], max_size=None) as ws:
+        page = Page(ws)
+        await page.call("Runtime.enable")
+        await page.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
+                        mobile=False)
+        yield page
+
+
 async def capture(debug_port: int, url: str, out: Path, wait_s: float, width: int, height: int,
                   at_fraction: float | None, load_s: float = LOAD_S) -> None:
-    with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list") as r:
-        page = next(t for t in json.load(r) if t["type"] == "page")
-    async with websockets.connect(page["webSocketDebuggerUrl"], max_size=None) as ws:
-        ids = iter(range(1, 1 << 30))
-
-        streaming: list[float] = []  # when the viewer said it streams the recording
-
-        async def call(method: str, **params):
-            n = next(ids)
-            await ws.send(json.dumps({"id": n, "method": method, "params": params}))
-            while True:
-                reply = json.loads(await ws.recv())
-                if not streaming and reply.get("method") == "Runtime.consoleAPICalled" and \
-                        STREAMING in json.dumps(reply["params"]["args"]):
-                    streaming.append(time.monotonic())
-                if reply.get("id") == n:
-                    if "error" in reply:
-                        raise RuntimeError(f"{method}: {reply['error']}")
-                    return reply.get("result", {})
-
-        await call("Runtime.enable")
-        await call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
-                   mobile=False)
+    async with open_page(debug_port, width, height) as page:
+        call, streaming = page.call, page.streaming
         await call("Page.navigate", url=url)
         # the page has settled when the viewer streams the recording (its console says so) and
         # two captures SETTLE_S apart are the same
@@ -122,6 +138,32 @@ async def capture(debug_port: int, url: str, out: Path, wait_s: float, width: in
         out.write_bytes(base64.b64decode(shot["data"]))
 
 
+@contextlib.contextmanager
+def browser(chromium: str, width: int, height: int, *sources: str):
+    """The web viewer (``rerun --serve-web`` on ``sources``: files, or none for its gRPC proxy)
+    and headless Chromium on a fresh profile, on free loopback ports; yields the ports (web page,
+    the viewer's gRPC server or proxy, DevTools) and stops both, with their children, after."""
+    env = dict(os.environ, RERUN_TELEMETRY="0", TELEMETRY_ENABLED="false")
+    web, grpc, debug = free_port(), free_port(), free_port()
+    procs = []
+    with tempfile.TemporaryDirectory(prefix="rerun-shot-") as profile:
+        try:
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "rerun", "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
+                 "--port", str(grpc), *sources], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                start_new_session=True))  # its own group: `python -m rerun` runs the viewer as a child
+            wait_http(f"http://127.0.0.1:{web}/", 60.0)
+            procs.append(subprocess.Popen(
+                [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--remote-debugging-port={debug}",
+                 f"--window-size={width},{height}", "about:blank"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+            wait_http(f"http://127.0.0.1:{debug}/json/version", 30.0)
+            yield web, grpc, debug
+        finally:
+            for proc in reversed(procs):  # each with its children, by its process group
+                stop_group(proc)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("rrd")
@@ -136,32 +178,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     args = parser.parse_args(argv)
     width, height = (int(v) for v in args.size.split("x"))
-    env = dict(os.environ, RERUN_TELEMETRY="0", TELEMETRY_ENABLED="false")
-    web, grpc, debug = free_port(), free_port(), free_port()
-    procs = []
-    with tempfile.TemporaryDirectory(prefix="rerun-shot-") as profile:
-        try:
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "rerun", "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
-                 "--port", str(grpc), args.rrd], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                start_new_session=True))  # its own group: `python -m rerun` runs the viewer as a child
-            wait_http(f"http://127.0.0.1:{web}/", 60.0)
-            procs.append(subprocess.Popen(
-                [args.chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--remote-debugging-port={debug}",
-                 f"--window-size={width},{height}", "about:blank"],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
-            wait_http(f"http://127.0.0.1:{debug}/json/version", 30.0)
-            source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
-            url = f"http://127.0.0.1:{web}/?url={source}&renderer=webgl"
-            fraction = None
-            if args.at is not None:
-                if not args.duration:
-                    parser.error("--at needs --duration (the recording's length in sim time)")
-                fraction = min(max(args.at / args.duration, 0.0), 1.0)
-            asyncio.run(capture(debug, url, Path(args.png), args.wait, width, height, fraction, args.min_load))
-        finally:
-            for proc in reversed(procs):  # each with its children, by its process group
-                stop_group(proc)
+    fraction = None
+    if args.at is not None:
+        if not args.duration:
+            parser.error("--at needs --duration (the recording's length in sim time)")
+        fraction = min(max(args.at / args.duration, 0.0), 1.0)
+    with browser(args.chromium, width, height, args.rrd) as (web, grpc, debug):
+        source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+        url = f"http://127.0.0.1:{web}/?url={source}&renderer=webgl"
+        asyncio.run(capture(debug, url, Path(args.png), args.wait, width, height, fraction, args.min_load))
     print(f"screenshot of {args.rrd}: {args.png}")
     return 0
 

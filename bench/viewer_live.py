@@ -38,14 +38,11 @@ import tempfile
 import threading
 import time
 import urllib.parse
-import urllib.request
 from pathlib import Path
-
-import websockets
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from bench.screenshots import CHROMIUM_FLAGS, STREAMING, free_port, stop_group, wait_http  # noqa: E402
+from bench.screenshots import browser, free_port, open_page, stop_group  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "viewer_live{}.json"  # "-push" with --push
 WATCH = "viz: watch live with:"
@@ -67,72 +64,51 @@ class Lines:
         return next((t for t, line in self.lines if text in line), None)
 
 
-async def open_page(debug_port: int, url: str, size: tuple[int, int]) -> None:
-    """Open ``url`` in the browser's page (--push: before the run)."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list") as r:
-        page = next(t for t in json.load(r) if t["type"] == "page")
-    async with websockets.connect(page["webSocketDebuggerUrl"], max_size=None) as ws:
-        for n, (method, params) in enumerate((
-                ("Emulation.setDeviceMetricsOverride", dict(width=size[0], height=size[1], deviceScaleFactor=1,
-                                                             mobile=False)),
-                ("Page.navigate", dict(url=url))), 1):
-            await ws.send(json.dumps({"id": n, "method": method, "params": params}))
-            while json.loads(await ws.recv()).get("id") != n:
-                pass
-
-
-async def watch(debug_port: int, url: str, rover: subprocess.Popen, out: Lines, t0: float, frames: Path,
-                interval_s: float, tail_s: float, size: tuple[int, int], push: bool = False) -> dict:
-    with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list") as r:
-        page = next(t for t in json.load(r) if t["type"] == "page")
-    async with websockets.connect(page["webSocketDebuggerUrl"], max_size=None) as ws:
-        ids = iter(range(1, 1 << 30))
-        streaming: list[float] = []
-
-        async def call(method: str, **params):
-            n = next(ids)
-            await ws.send(json.dumps({"id": n, "method": method, "params": params}))
-            while True:
-                reply = json.loads(await ws.recv())
-                if not streaming and reply.get("method") == "Runtime.consoleAPICalled" and \
-                        STREAMING in json.dumps(reply["params"]["args"]):
-                    streaming.append(time.monotonic() - t0)
-                if reply.get("id") == n:
-                    if "error" in reply:
-                        raise RuntimeError(f"{method}: {reply['error']}")
-                    return reply.get("result", {})
-
-        await call("Runtime.enable")
-        await call("Emulation.setDeviceMetricsOverride", width=size[0], height=size[1], deviceScaleFactor=1,
-                   mobile=False)
-        while out.first(WATCH) is None and not push:  # the page is opened once viz says where to watch
-            if rover.poll() is not None:
-                raise RuntimeError("rover up ended before viz served its stream")
-            await asyncio.sleep(0.1)
-        if not push:
-            await call("Page.navigate", url=url)
-        at_stream, first, last_change, previous, run_end, captures = None, None, None, None, None, []
-        while True:
+async def watch(debug_port: int, url: str, command: list[str], env: dict, frames: Path, interval_s: float,
+                tail_s: float, size: tuple[int, int], push: bool) -> tuple[dict, Lines]:
+    """Run ``command`` (`rover up`) with the page opened before it (``push``) or when viz says
+    where to watch; capture the page every ``interval_s`` until it stands still after the run."""
+    async with open_page(debug_port, *size) as page:
+        if push:  # the page is open, on the viewer's proxy, before the run
+            await page.call("Page.navigate", url=url)
             await asyncio.sleep(interval_s)
-            data = (await call("Page.captureScreenshot", format="png"))["data"]
-            now = time.monotonic() - t0
-            digest = hashlib.sha1(data.encode()).hexdigest()
-            (frames / f"{now:07.1f}s.png").write_bytes(base64.b64decode(data))
-            captures.append(now)
-            if streaming and at_stream is None:
-                at_stream = digest  # the page as it stood when the stream began
-            elif at_stream is not None and first is None and digest != at_stream:
-                first = now
-            if previous is not None and digest != previous:
-                last_change = now
-            previous = digest
-            if run_end is None and rover.poll() is not None:
-                run_end = now
-            if run_end is not None and (last_change is None or now - last_change >= 2 * interval_s
-                                        or now - run_end > tail_s):
-                break
-        return dict(streaming_s=streaming[0] if streaming else None, first_frame_s=first,
-                    last_change_s=last_change, run_end_s=run_end, captures=len(captures))
+        t0 = time.monotonic()
+        rover = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                 text=True, start_new_session=True)
+        try:
+            out = Lines(rover, t0)
+            if not push:  # the page is opened once viz says where to watch (it would not retry)
+                while out.first(WATCH) is None:
+                    if rover.poll() is not None:
+                        raise RuntimeError("rover up ended before viz served its stream")
+                    await asyncio.sleep(0.1)
+                await page.call("Page.navigate", url=url)
+            at_stream, first, last_change, previous, run_end, captures = None, None, None, None, None, 0
+            while True:
+                await asyncio.sleep(interval_s)
+                data = (await page.call("Page.captureScreenshot", format="png"))["data"]
+                now = time.monotonic() - t0
+                digest = hashlib.sha1(data.encode()).hexdigest()
+                (frames / f"{now:07.1f}s.png").write_bytes(base64.b64decode(data))
+                captures += 1
+                if page.streaming and at_stream is None:
+                    at_stream = digest  # the page as it stood when the stream began
+                elif at_stream is not None and first is None and digest != at_stream:
+                    first = now
+                if previous is not None and digest != previous:
+                    last_change = now
+                previous = digest
+                if run_end is None and rover.poll() is not None:
+                    run_end = now
+                if run_end is not None and (last_change is None or now - last_change >= 2 * interval_s
+                                            or now - run_end > tail_s):
+                    break
+            rover.wait(600)
+        finally:
+            stop_group(rover)
+    streaming = page.streaming[0] - t0 if page.streaming else None  # < 0: before the run (--push)
+    return dict(streaming_s=streaming, first_frame_s=first, last_change_s=last_change, run_end_s=run_end,
+                captures=captures), out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -149,51 +125,27 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     size = tuple(int(v) for v in args.size.split("x"))
     env = dict(os.environ, RERUN_TELEMETRY="0", TELEMETRY_ENABLED="false")
-    web, own_grpc, debug, router, grpc = (free_port() for _ in range(5))
     load_before = os.getloadavg()
-    procs = []
-    with tempfile.TemporaryDirectory(prefix="viewer-live-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="viewer-live-") as tmp, browser(args.chromium, *size) as (web, proxy, debug):
         frames = args.frames or Path(tmp) / "frames"
         frames.mkdir(parents=True, exist_ok=True)
-        try:  # the browser is open on the viewer's page host before the run
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "rerun", "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
-                 "--port", str(own_grpc)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                start_new_session=True))
-            wait_http(f"http://127.0.0.1:{web}/", 60.0)
-            procs.append(subprocess.Popen(
-                [args.chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp}/profile", f"--remote-debugging-port={debug}",
-                 f"--window-size={size[0]},{size[1]}", "about:blank"],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
-            wait_http(f"http://127.0.0.1:{debug}/json/version", 30.0)
-            live = ["--viewer", f"rerun+http://127.0.0.1:{own_grpc}/proxy"] if args.push else ["--grpc-port", str(grpc)]
-            command = [sys.executable, "-m", "services.cli", "up", "--mode", "realtime", "--port", str(router),
-                       *live, "--distance", f"{args.distance:g}", "--runs-dir", f"{tmp}/runs", "--run-name", "live"]
-            source = urllib.parse.quote(f"rerun+http://127.0.0.1:{own_grpc if args.push else grpc}/proxy", safe="")
-            url = f"http://127.0.0.1:{web}/?url={source}&renderer=webgl"
-            if args.push:  # the page is open, on the viewer's proxy, before the run
-                asyncio.run(open_page(debug, url, size))
-                time.sleep(args.interval)
-            t0 = time.monotonic()
-            rover = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, start_new_session=True)
-            procs.append(rover)
-            out = Lines(rover, t0)
-            figures = asyncio.run(watch(debug, url, rover, out, t0, frames, args.interval, args.tail, size,
-                                        args.push))
-            rover.wait(600)
-        finally:
-            for proc in reversed(procs):
-                stop_group(proc)
-        figures = dict(watch_s=out.first(WATCH), **figures)
-        viz = [line for _, line in out.lines if line.startswith("viz:") or "overrun" in line or "imu_stale" in line]
-        result = dict(figures, push=args.push, distance_m=args.distance, interval_s=args.interval, load_before=load_before,
-                      load_after=os.getloadavg(), cores=os.cpu_count(), frames=str(frames) if args.frames else None,
-                      command=" ".join(["rover", *command[3:]]), viz=viz[-6:])
+        grpc = free_port()
+        live = ["--viewer", f"rerun+http://127.0.0.1:{proxy}/proxy"] if args.push else ["--grpc-port", str(grpc)]
+        command = [sys.executable, "-m", "services.cli", "up", "--mode", "realtime", "--port", str(free_port()),
+                   *live, "--distance", f"{args.distance:g}", "--runs-dir", f"{tmp}/runs", "--run-name", "live"]
+        source = urllib.parse.quote(f"rerun+http://127.0.0.1:{proxy if args.push else grpc}/proxy", safe="")
+        url = f"http://127.0.0.1:{web}/?url={source}&renderer=webgl"
+        figures, out = asyncio.run(watch(debug, url, command, env, frames, args.interval, args.tail, size, args.push))
+    figures = dict(watch_s=out.first(WATCH), **figures)
+    notes = [line for _, line in out.lines if line.startswith("viz:") or "overrun" in line or "imu_stale" in line]
+    result = dict(figures, push=args.push, distance_m=args.distance, interval_s=args.interval, load_before=load_before,
+                  load_after=os.getloadavg(), cores=os.cpu_count(), frames=str(frames) if args.frames else None,
+                  command=" ".join(["rover", *command[4:]]), notes=notes[-8:])
     for key in ("watch_s", "streaming_s", "first_frame_s", "run_end_s", "last_change_s"):
         value = result[key]
         print(f"{key:14s} {'-' if value is None else f'{value:.1f} s'}")
     print(f"load before {load_before[0]:.1f}, after {result['load_after'][0]:.1f} on {os.cpu_count()} cores")
+    print("\n".join(notes[-8:]))
     results = Path(str(RESULTS).format("-push" if args.push else ""))
     results.parent.mkdir(parents=True, exist_ok=True)
     results.write_text(json.dumps(result, indent=2) + "\n")
