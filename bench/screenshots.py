@@ -5,7 +5,8 @@
 Serves the file with the rerun-sdk wheel's viewer (``rerun --serve-web`` on free loopback
 ports), opens it in Debian's headless Chromium with software WebGL (SwiftShader,
 ``&renderer=webgl``) and a fresh profile, waits until the page has settled (the viewer's console
-says it streams the file and two captures ``SETTLE_S`` apart are alike; at most ``--wait``), optionally moves the
+says it streams the file, two captures ``SETTLE_S`` apart are alike and the time panel's bar is
+drawn; at most ``--wait``), optionally moves the
 time cursor to ``--at`` seconds of sim time (a click on the collapsed time panel's bar at that
 fraction of the recording: ``--duration`` gives the recording's length), and captures the page
 through the DevTools protocol (``Page.captureScreenshot``). Needs ``apt-get install chromium``;
@@ -24,11 +25,13 @@ import shutil
 import signal
 import socket
 import subprocess
+import struct
 import sys
 import tempfile
 import time
 import urllib.parse
 import urllib.request
+import zlib
 from pathlib import Path
 
 import websockets
@@ -77,6 +80,37 @@ def wait_http(url: str, timeout_s: float) -> None:
             time.sleep(0.3)
 
 
+def row_pixels(png: bytes) -> list[tuple[int, ...]]:
+    """The pixels of a one-row, 8-bit RGB(A) PNG (as Chromium's captures are), without an image library."""
+    pos, idat, width, channels = 8, b"", 0, 0
+    while pos < len(png):
+        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
+        data = png[pos + 8:pos + 8 + length]
+        if kind == b"IHDR":
+            width, _, depth, color = struct.unpack(">IIBB", data[:10])
+            if depth != 8 or color not in (2, 6):
+                raise ValueError(f"not an 8-bit RGB(A) PNG (depth {depth}, colour type {color})")
+            channels = 3 if color == 2 else 4
+        elif kind == b"IDAT":
+            idat += data
+        pos += 12 + length
+    raw = zlib.decompress(idat)
+    kind, row = raw[0], bytearray(raw[1:1 + width * channels])
+    if kind in (1, 3, 4):  # Sub, Average, Paeth on the first row: from the pixel to the left
+        for i in range(channels, len(row)):
+            row[i] = (row[i] + (row[i - channels] // 2 if kind == 3 else row[i - channels])) & 0xFF
+    return [tuple(row[i:i + channels]) for i in range(0, len(row), channels)]
+
+
+async def timebar_drawn(call, height: int) -> bool:
+    """Whether the collapsed time panel's bar is drawn (the recording's time range is known):
+    most of its row dark. A page still loading has no time panel yet."""
+    clip = dict(x=TIMEBAR_X[0], y=height - TIMEBAR_FROM_BOTTOM, width=TIMEBAR_X[1] - TIMEBAR_X[0], height=1, scale=1)
+    shot = await call("Page.captureScreenshot", format="png", clip=clip)
+    pixels = row_pixels(base64.b64decode(shot["data"]))
+    return sum(sum(p[:3]) < 300 for p in pixels) > 0.5 * len(pixels)
+
+
 class Page:
     """The browser's page through the DevTools protocol: ``await call(method, **params)``;
     ``streaming`` holds when (time.monotonic()) the viewer's console said it streams a recording."""
@@ -105,7 +139,8 @@ async def open_page(debug_port: int, width: int, height: int):
     """The browser's (blank) page at ``width`` x ``height``, its console heard (a Page)."""
     with urllib.request.urlopen(f"http://127.0.0.1:{debug_port}/json/list") as r:
         target = next(t for t in json.load(r) if t["type"] == "page")
-    async with websockets.connect(target["webSocketDebuggerUrl"], max_size=None) as ws:
+    # no keepalive pings: a loaded browser answers them too late and the connection would be closed
+    async with websockets.connect(target["webSocketDebuggerUrl"], max_size=None, ping_interval=None) as ws:
         page = Page(ws)
         await page.call("Runtime.enable")
         await page.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
@@ -124,7 +159,8 @@ async def capture(debug_port: int, url: str, out: Path, wait_s: float, width: in
         while time.monotonic() - started < wait_s:
             await asyncio.sleep(SETTLE_S)
             shot = (await call("Page.captureScreenshot", format="png"))["data"]
-            if shot == last and streaming and time.monotonic() - streaming[0] > load_s:
+            if shot == last and streaming and time.monotonic() - streaming[0] > load_s \
+                    and await timebar_drawn(call, height):
                 break
             last = shot
         if at_fraction is not None:  # click on the time bar, then let the views redraw

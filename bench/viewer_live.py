@@ -80,7 +80,8 @@ async def watch(debug_port: int, url: str, command: list[str], env: dict, frames
             if not push:  # the page is opened once viz says where to watch (it would not retry)
                 while out.first(WATCH) is None:
                     if rover.poll() is not None:
-                        raise RuntimeError("rover up ended before viz served its stream")
+                        raise RuntimeError("rover up ended before viz served its stream:\n"
+                                           + "\n".join(line for _, line in out.lines[-20:]))
                     await asyncio.sleep(0.1)
                 await page.call("Page.navigate", url=url)
             at_stream, first, last_change, previous, run_end, captures = None, None, None, None, None, 0
