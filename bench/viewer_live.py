@@ -4,14 +4,14 @@
 
 What a researcher does: the browser is open (headless Chromium, software WebGL, as
 bench/screenshots.py), `rover up --mode realtime --grpc-port G` starts, and the page is opened
-on the live stream when `rover up` prints `viz: watch live with: ...` (a page opened before does
+on the live stream when `rover up` prints `live: rerun --connect ...` (a page opened before does
 not retry: docs/viewer.md). With ``--push`` the page is open before `rover up`, on the viewer's
 own proxy (``rerun --serve-web --bind 127.0.0.1 --port P``), and `rover up --viewer
 rerun+http://127.0.0.1:P/proxy` pushes the run to it. From then on the page is captured every ``--interval`` seconds
 until it stands still after the run (or ``--tail`` seconds past it). The figures, in seconds of
 wall time from the start of `rover up`:
 
-- ``watch_s``: viz prints where to watch (its gRPC server is up);
+- ``watch_s``: `rover up` prints where to watch (every service is up; the plant starts next);
 - ``streaming_s``: the viewer's console says it streams from the gRPC endpoint;
 - ``first_frame_s``: the first capture that differs from the page as it stood when streaming
   began (the layout with the run's first data; check it in the saved frames);
@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 from bench.screenshots import browser, free_port, open_page, stop_group  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "viewer_live{}.json"  # "-push" with --push
-WATCH = "viz: watch live with:"
+WATCH = "live: rerun --connect"  # rover up, once every service is up (the plant starts next)
 
 
 class Lines:

@@ -531,6 +531,41 @@ def test_the_wheel_panel_draws_each_force_at_one_scale_for_left_and_right(tmp_pa
     assert {"-0.2", "0", "0.2", "30"} <= set(ticks)
 
 
+@pytest.mark.parametrize("name", sorted(ROVERS))
+def test_the_wheel_panels_labels_stand_clear_of_its_bars(tmp_path, name):
+    """Issue 27: on the six-wheel rover the panel's labels covered its bars (the column titles
+    over the first row, Fx's tick numbers touching, the slip ticks over the colour bar). Measured
+    on the screenshot (1920 x 1080, six wheels): a row is 20.5 px, a label about 20 px high and
+    drawn about 12 px (0.6 row) below its point; "+19.9 N" is about 50 px wide (1.2 rows each
+    side). Everything stands inside the panel's fixed bounds."""
+    from services.viz import panel
+
+    drop, half_high, half_wide = 0.6, 0.45, 1.2  # [rows]
+    rover = ROVERS[name][1]
+    rrd, _ = record(tmp_path, rover, name=name)
+    strips = rows(rrd, "/panel/ft")[0]["LineStrips2D:strips"] + rows(rrd, "/panel/wheels")[0]["LineStrips2D:strips"]
+    top = min(y for strip in strips for _, y in strip) - panel.BAR_HALF
+    bottom = max(y for strip in strips for _, y in strip) + panel.BAR_HALF
+    titles = static_values(rrd, "/panel/titles")["Points2D:positions"]
+    ticks = static_values(rrd, "/panel/tick_labels")["Points2D:positions"]
+    colour = [y for strip in static_values(rrd, "/panel/slip_colour_bar")["LineStrips2D:strips"] for _, y in strip]
+    assert all(y + drop + half_high < top for _, y in titles)
+    assert all(y + drop - half_high > bottom for _, y in ticks)
+    assert min(colour) - 0.2 > max(y for _, y in ticks) + drop + half_high  # the colour bar's radius 0.2
+    row_px, char_px, pad_px = 20.5, 8.0, 10.0  # a row, a character of a number, a label box's margins
+    for c in panel.columns(rover):
+        ticks_ = sorted(c.ticks)
+        for a, b in zip(ticks_, ticks_[1:]):  # neighbouring tick numbers do not touch
+            width = ((len(f"{a:g}") + len(f"{b:g}")) / 2 * char_px + pad_px) / row_px
+            assert c.x(b) - c.x(a) > width, (c.key, a, b)
+        number_x, _ = panel.number_at(c, 0.0)
+        assert number_x - half_wide > c.x(c.hi) + panel.BAR_HALF  # clear of a full bar's round end
+    view = next(view for view in blueprint_of(rrd)["views"].values() if view["origin"] == "panel")
+    (bounds,) = view["VisualBounds2D"]["VisualBounds2D:range"]
+    y0, y1 = bounds["y_range"]
+    assert y0 < min(y for _, y in titles) and max(colour) + 0.2 < y1
+
+
 def test_discrete_signals_draw_every_control_step_as_steps(tmp_path):
     """Issue 27: theta', u and the commands take two values; averaged over a pixel they drew
     a plateau halfway. Every series is drawn point by point (no aggregation), those of the

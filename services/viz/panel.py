@@ -12,7 +12,10 @@ and numbers:
 
 Fx's and Fz's ranges follow the rover's static load per wheel (``ranges``), so that any rover's
 forces fill their columns. Pure geometry: services.viz.view logs it (entities ``panel/...``).
-Panel units: a row is 1 high; x grows to the right, y down (Rerun's 2D views).
+Panel units: a row is 1 high; x grows to the right, y down (Rerun's 2D views). The column titles
+stand ``TITLE_ABOVE`` over the first row, the tick numbers ``TICKS_BELOW`` under the last and the
+slip colour bar ``COLOUR_BAR_BELOW`` under it, so that no label covers a bar (a label is about
+20 px high, a row 23-30 px on a 1080 px page).
 """
 
 from __future__ import annotations
@@ -24,16 +27,20 @@ import numpy as np
 from services.rover import Rover
 
 __all__ = ["SLIP_RANGE", "SINKAGE_RANGE_MM", "Column", "columns", "ranges", "row_order", "row_y", "bar", "number_at",
-           "slip_color", "colour_bar", "nice", "NAME_WIDTH", "COLUMN_WIDTH", "BAR_HALF"]
+           "slip_color", "colour_bar", "nice", "NAME_WIDTH", "COLUMN_WIDTH", "BAR_HALF", "TITLE_ABOVE", "TICKS_BELOW",
+           "COLOUR_BAR_BELOW"]
 
 SLIP_RANGE = 0.2  # chosen: EX1's slips in the paper's runs lie within about +-0.15 [-]
 SINKAGE_RANGE_MM = 30.0  # chosen: the runs' sinkage is 10-25 mm [mm]
 GRAVITY = 9.81  # [m/s^2] the load scale only (the plant's soil gives the physics' gravity)
 NAME_WIDTH = 1.4  # the wheel names' column [panel units]
 COLUMN_WIDTH = 4.0
-COLUMN_GAP = 2.6  # room for the numbers, right of each column
+COLUMN_GAP = 3.2  # room for the numbers, right of each column, clear of a full bar's round end
 SIDE_GAP = 0.5  # between the left and right rows
 BAR_HALF = 0.3  # half a bar's thickness
+TITLE_ABOVE = 1.5  # the column titles over the first row's centre
+TICKS_BELOW = 0.45  # the tick numbers under the last row's bottom edge (its centre + 0.7)
+COLOUR_BAR_BELOW = 1.5  # the slip colour bar under the tick numbers' row
 
 
 class Column:
@@ -71,7 +78,8 @@ def _ticks(lo: float, hi: float, step: float) -> list[float]:
 
 def columns(rover: Rover) -> list[Column]:
     fx, fz = ranges(rover)
-    specs = [("fx", "Fx [N] (+ pulls)", -fx, fx, fx / 2, "N"), ("fz", "Fz [N]", 0.0, fz, fz / 4, "N"),
+    # three ticks a force column (the ends and zero, or the middle): their numbers stay apart
+    specs = [("fx", "Fx [N] (+ pulls)", -fx, fx, fx, "N"), ("fz", "Fz [N]", 0.0, fz, fz / 2, "N"),
              ("sinkage", "sinkage [mm]", 0.0, SINKAGE_RANGE_MM, 10.0, "mm"),
              ("slip", "slip [-]", -SLIP_RANGE, SLIP_RANGE, SLIP_RANGE, "")]
     return [Column(key, title, lo, hi, _ticks(lo, hi, step), NAME_WIDTH + k * (COLUMN_WIDTH + COLUMN_GAP), unit)

@@ -275,11 +275,12 @@ def blueprint(rover: Rover | None = None, heading: tuple[float, float] | None = 
                                        eye_up=(0.0, 0.0, 1.0), position=position, look_target=target))
     columns = panel.columns(rover) if rover is not None else []
     rows = rover.count + 1 if rover is not None else 5
+    wheel_share = 3 + max(rows - 5, 0) / 2  # a taller panel for more wheels: rows keep their height
     wheels = rrb.Spatial2DView(
         origin="panel", name="wheels at the time cursor, one scale per column (left side above, right below)",
         visual_bounds=rrb.VisualBounds2D(
             x_range=(-0.2, (columns[-1].x0 + panel.COLUMN_WIDTH + 0.6) if columns else 25.0),
-            y_range=(-1.6, rows + 2.0)))
+            y_range=(-panel.TITLE_ABOVE - 0.6, rows + panel.TICKS_BELOW + panel.COLOUR_BAR_BELOW + 0.6)))
     whole = rrb.Spatial3DView(
         origin="world", name="the whole path from above (reference green, trajectory red; grid 1 m)",
         contents=["+ world/**", "- world/rover/wheels", "- world/rover/grousers", "- world/rover/camera"],
@@ -291,7 +292,7 @@ def blueprint(rover: Rover | None = None, heading: tuple[float, float] | None = 
     faults = rrb.TextLogView(origin="faults", name="faults on the bus (service code: reason, count)")
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(follow, wheels, whole, faults, row_shares=[5, 3, 3, 1]),
+            rrb.Vertical(follow, wheels, whole, faults, row_shares=[5, wheel_share, 3, 1]),
             rrb.Vertical(*(plot(o) for o in CONTROL_PLOTS)),
             rrb.Vertical(*(plot(o) for o in WHEEL_PLOTS)),
             column_shares=[2, 1, 1],
@@ -472,9 +473,9 @@ class RerunView:
             axes.append([(c.zero, -0.6), (c.zero, bottom)])
             for t in c.ticks:
                 ticks.append([(c.x(t), -0.6), (c.x(t), bottom)])
-                tick_at.append((c.x(t), bottom + 0.35))
+                tick_at.append((c.x(t), bottom + panel.TICKS_BELOW))
                 tick_labels.append(f"{t:g}")
-            titles.append((c.x0 + panel.COLUMN_WIDTH / 2, -1.0))
+            titles.append((c.x0 + panel.COLUMN_WIDTH / 2, -panel.TITLE_ABOVE))
         self._put("panel/ticks", rr.LineStrips2D(ticks, colors=[COLORS["tick"]], radii=[0.01], draw_order=1.0),
                   static=True)
         self._put("panel/axes", rr.LineStrips2D(axes, colors=[COLORS["axis"]], radii=[0.02], draw_order=3.0),
@@ -484,7 +485,7 @@ class RerunView:
         self._put("panel/titles", rr.Points2D(titles, radii=[0.01], colors=[COLORS["axis"]],
                                               labels=[c.title for c in self._columns.values()], show_labels=True),
                   static=True)
-        strips, colors = panel.colour_bar(self._columns["slip"], bottom + 1.3)
+        strips, colors = panel.colour_bar(self._columns["slip"], bottom + panel.TICKS_BELOW + panel.COLOUR_BAR_BELOW)
         self._put("panel/slip_colour_bar", rr.LineStrips2D(strips, colors=colors, radii=[0.2]), static=True)
 
     def _draw_ground(self) -> None:
