@@ -2,7 +2,10 @@
 
 - the shipped scenarios load, follow a path and say why they stress the controllers;
 - a small campaign through the real services (a terrain scenario: cross slope, a soft patch,
-  a path) gives, bit for bit, the truths and commands of the in-process closed loop;
+  a path) gives, bit for bit, the truths and commands of the in-process closed loop, on one
+  lane of services per job (services.lab.trials.run_lanes);
+- a lane's trial after a trial of another scenario equals a trial of fresh processes, every
+  message of its log field by field;
 - `rover report DIR` writes entrapment.csv with exactly its columns, one row per scenario and
   controller, the Markdown and the figures;
 - the figures of a trial: entrapped when stuck or embedded, the outer side from the
@@ -22,7 +25,9 @@ from services.lab.closed_loop import simulate
 from services.lab.entrapment import (COLUMNS, SCENARIOS, STARTUP_S, TrialRun, energy,
                                      load_trial, outer_side, rows, run_entrapment,
                                      trial_metrics)
+from services.lab.analysis import read_messages
 from services.lab.report import write_report
+from services.lab.trials import Lane, Trial, run_trial
 from services.plant.params import load_vehicle
 from services.plant.scenario import load_scenario
 from services.rover import load_rover
@@ -74,6 +79,39 @@ def test_the_closed_loop_is_bit_identical_to_the_services_on_a_terrain_scenario(
         # ended on a tick's boundary) steps nothing
         stepped = [c for c in sim.commands if c.imu_stamp_ns < sim.truths[-1].stamp_ns]
         assert len(bus.states) == len(stepped)
+
+
+def test_the_campaign_runs_its_trials_on_lanes_of_services(campaign):
+    out, _ = campaign
+    # one set of service logs per lane (jobs=2), not one per trial of fresh processes
+    assert sorted(p.name for p in (out / "services").iterdir()) == ["lane0", "lane1"]
+
+
+COMPARED = ("Truth", "Imu", "Wrench", "PrismPosition", "WheelCommand", "ControllerStatus", "WheelState")
+
+
+def test_a_lanes_terrain_trial_equals_a_fresh_processes_trial(router, tmp_path):
+    scenario = _terrain_scenario(tmp_path)
+    decel = lambda name: Trial(rover_id=name, mode="decel", v_ref=0.5, trial=0, seed=1,  # noqa: E731
+                               log=f"logs/{name}.mcap")
+    lane = Lane("lane0", router, "scenarios/paper.toml", tmp_path).start()  # no path, flat
+    try:  # first another scenario (another start heading, another law and seed), then ours
+        first = lane.run(Trial(rover_id="heading-kinematic", mode="kinematic", v_ref=0.5, trial=0,
+                               seed=4, log="logs/heading.mcap"),
+                         "scenarios/heading-error.toml", tmp_path, distance_m=0.6)
+        again = lane.run(decel("lane-decel"), scenario, tmp_path, distance_m=1.0)
+    finally:
+        assert lane.close() == []  # every service stopped cleanly
+    assert first.ok and again.ok, (first.error, again.error)
+    fresh = run_trial(decel("fresh-decel"), router, scenario, tmp_path, [], distance_m=1.0)
+    assert fresh.ok, fresh.error
+    ours = read_messages(tmp_path / again.log, COMPARED)
+    theirs = read_messages(tmp_path / fresh.log, COMPARED)
+    for name in COMPARED:
+        assert ours[name] and len(ours[name]) == len(theirs[name]), name
+        assert ours[name] == theirs[name], name  # bit for bit: msgspec compares every field
+    assert ours["Truth"][-1].done
+    assert len({s.psi_ref for s in ours["ControllerStatus"]}) > 10  # the guidance steered
 
 
 def test_rover_report_writes_the_entrapment_table_and_figures(campaign):

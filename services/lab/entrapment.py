@@ -13,7 +13,9 @@ says the difference should show:
 Each scenario gives a straight path (Y = 0) that the controllers follow by line-of-sight
 guidance. Open loop, deceleration-only and kinematic run every scenario with the same seeds,
 terrain and gains (nothing is tuned per controller), as real services in lockstep, one MCAP
-log per trial (services.lab.trials.run_trial, the paper campaign's runner).
+log per trial: one lane of services per job, up across the trials, each trial a RunRequest on
+its scenario (services.lab.trials.run_lanes, as the paper campaign runs; tests/test_lanes.py
+checks that a lane's trial equals a fresh-process one).
 
 The report (``rover report DIR`` dispatches here for an entrapment campaign) computes per
 trial, from its log, and per (scenario, mode) over the trials:
@@ -50,7 +52,6 @@ import os
 import sys
 import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
@@ -267,7 +268,7 @@ def run_entrapment(out: Path, scenarios: Sequence[str] = SCENARIOS,
                    progress: bool = True, force: bool = False) -> list[EntrapmentTrial]:
     """Run every trial (``jobs`` at a time) through the services and write
     ``out/campaign.json``. Bad input is a ConfigError before any directory or process."""
-    from services.lab.trials import Trial as CampaignTrial, free_endpoint, rover_name, run_trial
+    from services.lab.trials import Trial as CampaignTrial, free_endpoint, rover_name, run_lanes
     from services.up import Stack
 
     out = Path(out)
@@ -298,34 +299,30 @@ def run_entrapment(out: Path, scenarios: Sequence[str] = SCENARIOS,
     start = time.monotonic()
     done: list[EntrapmentTrial] = []
 
-    def one(trial: EntrapmentTrial) -> EntrapmentTrial:
-        ran = run_trial(CampaignTrial(rover_id=trial.rover_id, mode=trial.mode, v_ref=trial.v_ref,
-                                      trial=trial.trial, seed=trial.seed, log=trial.log),
-                        endpoint, trial.scenario, out, [], cancel, rovers[trial.scenario],
-                        distance_m)
-        trial.wall_s, trial.ok, trial.error = ran.wall_s, ran.ok, ran.error
-        return trial
+    by_id = {t.rover_id: t for t in todo}
+    lock = threading.Lock()
 
+    def finished(ran: CampaignTrial) -> None:  # a lane's thread
+        trial = by_id[ran.rover_id]
+        trial.wall_s, trial.ok, trial.error = ran.wall_s, ran.ok, ran.error
+        with lock:
+            done.append(trial)
+            if progress:
+                sys.stderr.write(f"\r{len(done)}/{len(todo)} trials, {time.monotonic() - start:5.1f} s "
+                                 f"({trial.rover_id} {'ok' if trial.ok else 'FAILED'})   ")
+                sys.stderr.flush()
+
+    # a lane's services run one rover: one round of lanes per rover file, each trial on its scenario
+    by_rover: dict[str, list[CampaignTrial]] = {}
+    for t in todo:
+        by_rover.setdefault(rovers[t.scenario], []).append(CampaignTrial(
+            rover_id=t.rover_id, mode=t.mode, v_ref=t.v_ref, trial=t.trial, seed=t.seed, log=t.log))
     router.start("router")
     try:
         router.wait_port("router", "127.0.0.1", int(endpoint.rsplit(":", 1)[1]))
-        with ThreadPoolExecutor(jobs) as pool:
-            try:
-                pending = {pool.submit(one, t) for t in todo}
-                while pending:
-                    finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                    for future in finished:
-                        done.append(future.result())
-                        if progress:
-                            last = done[-1]
-                            sys.stderr.write(f"\r{len(done)}/{len(todo)} trials, "
-                                             f"{time.monotonic() - start:5.1f} s ({last.rover_id} "
-                                             f"{'ok' if last.ok else 'FAILED'})   ")
-                            sys.stderr.flush()
-            except BaseException:
-                cancel.set()
-                pool.shutdown(cancel_futures=True)
-                raise
+        for rover_file, group in by_rover.items():
+            run_lanes(group, jobs, endpoint, lambda t: by_id[t.rover_id].scenario, out, rover_file,
+                      distance_m, cancel, finished)
     finally:
         router.stop()
         if progress:

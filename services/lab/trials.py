@@ -4,7 +4,7 @@
 :func:`run_lanes` keeps one set of services per job up across the trials (:class:`Lane`,
 the run lifecycle of services.runs) and gives each trial the same result and log contents
 (tests/test_lanes.py compares them). Shared by the paper's campaign (services.lab.campaign)
-and the entrapment campaign (services.lab.entrapment).
+and the entrapment campaign (services.lab.entrapment: each trial on its own scenario).
 """
 
 from __future__ import annotations
@@ -142,13 +142,17 @@ class Lane:
 
     def start(self) -> "Lane":
         """Start the services and wait for their tokens (ServiceDied if one fails)."""
+        alive: set[str] = set()  # the tokens seen so far (one subscription: none is missed)
+        self._bus.watch_alive(lambda service, up: (alive.add if up else alive.discard)(service))
         for name in self.SERVICES:
             self.stack.start(name)
         deadline = time.monotonic() + self.START_TIMEOUT_S
-        while not self._bus.wait_alive(set(self.SERVICES), timeout_s=0.5):
+        while not set(self.SERVICES) <= alive:
             self.stack.check()
             if time.monotonic() > deadline:
-                raise ServiceDied(self.name, None, reason=f"services not alive after {self.START_TIMEOUT_S:g} s")
+                missing = ", ".join(sorted(set(self.SERVICES) - alive))
+                raise ServiceDied(self.name, None, reason=f"{missing} not alive after {self.START_TIMEOUT_S:g} s")
+            time.sleep(0.1)
         return self
 
     def _request(self, **fields) -> None:
@@ -209,15 +213,17 @@ class Lane:
         return self.stack.stop()
 
 
-def run_lanes(todo: list[Trial], jobs: int, endpoint: str, scenario: str, out: Path,
-              rover: str, distance_m: float | None, cancel: threading.Event,
+def run_lanes(todo: list[Trial], jobs: int, endpoint: str, scenario: str | Callable[[Trial], str],
+              out: Path, rover: str, distance_m: float | None, cancel: threading.Event,
               on_done: Callable[[Trial], None], extra_plant: Sequence[str] = ()) -> None:
     """Run ``todo`` on ``jobs`` lanes (:class:`Lane`, ``lane<k>``), each taking the next
     trial when its last one ends; ``on_done(trial)`` (a lane's thread) for each trial run.
+    ``scenario``: the scenario file of every trial, or a function giving each trial's.
     A lane whose services fail fails its trial and starts afresh for the next one. Returns
     when every trial has run, or at once (running trials stop) when ``cancel`` is set."""
     pending = list(reversed(todo))
     lock = threading.Lock()
+    scenario_of = scenario if callable(scenario) else lambda trial: scenario
 
     def next_trial() -> Trial | None:
         with lock:
@@ -227,9 +233,10 @@ def run_lanes(todo: list[Trial], jobs: int, endpoint: str, scenario: str, out: P
         lane = None
         while (trial := next_trial()) is not None:
             try:
-                if lane is None:
-                    lane = Lane(f"lane{k}", endpoint, scenario, out, rover, extra_plant).start()
-                lane.run(trial, scenario, out, cancel, distance_m)
+                if lane is None:  # assigned before it starts: a failed start is closed below
+                    lane = Lane(f"lane{k}", endpoint, scenario_of(trial), out, rover, extra_plant)
+                    lane.start()
+                lane.run(trial, scenario_of(trial), out, cancel, distance_m)
             except ServiceDied as died:
                 trial.error = str(died)
             if not trial.ok and lane is not None:  # a failed run may leave a service behind
