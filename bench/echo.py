@@ -1,5 +1,8 @@
 """A bare zenoh echo: the floor that bench/latency.py compares the controller against.
 
+With ``--pong ""`` it only receives (bench/footprint.py: the CPU of a bare subscriber of the
+IMU stream beside the controller's).
+
 It imports zenoh directly on purpose: it is the baseline, not part of the stack.
 """
 
@@ -29,9 +32,12 @@ def main() -> None:
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     with zenoh.open(cfg) as session:
-        pong = session.declare_publisher(args.pong, congestion_control=zenoh.CongestionControl.BLOCK,
-                                         express=True)
-        sub = session.declare_subscriber(args.ping, lambda s: pong.put(s.payload.to_bytes()))
+        if args.pong:
+            pong = session.declare_publisher(args.pong, congestion_control=zenoh.CongestionControl.BLOCK,
+                                             express=True)
+            sub = session.declare_subscriber(args.ping, lambda s: pong.put(s.payload.to_bytes()))
+        else:
+            sub = session.declare_subscriber(args.ping, lambda s: s.payload.to_bytes())
         token = session.liveliness().declare_token("bench/alive/echo")  # noqa: F841 (held)
         stop.wait()
         sub.undeclare()

@@ -5,12 +5,19 @@ feed writes only its .rrd: --grpc-port 0) and samples each service process (a ch
 `rover up`, named by its `rover <service>` command) every --interval seconds from --warmup s
 after the plant started until it ends: CPU % of one core over that window (user + system
 ticks of /proc/<pid>/stat) and the resident set size (VmRSS of /proc/<pid>/status, the
-largest sample).
+largest sample). The window opens once every service `rover up` starts for this run
+(services.up.service_commands: the router too) is running under its own name, so each is
+measured over the same seconds; a service missing from the window fails the benchmark.
 
     python bench/footprint.py [--distance 10] [--warmup 3] [--interval 0.5]
 
+Beside them, over the same window, a bare zenoh subscriber of the same IMU stream (bench/echo.py
+receiving only, a client of the same router): ``bare_imu_subscriber_cpu_pct``, the floor under
+the controller's figure that Python and zenoh set before any of our code runs.
+
 Writes bench/results/footprint.json: <service>_cpu_pct and <service>_rss_mb for every
-service (controller_cpu_pct, controller_rss_mb, plant_cpu_pct, ...), window_s, loadavg.
+service (controller_cpu_pct, controller_rss_mb, plant_cpu_pct, ...), the bare subscriber's,
+window_s, loadavg.
 """
 
 from __future__ import annotations
@@ -25,11 +32,23 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
 TICK = os.sysconf("SC_CLK_TCK")
+BARE = "bare_imu_subscriber"  # bench/echo.py receiving the IMU stream only
+
+
+def expected_services() -> set[str]:
+    """The services `rover up --grpc-port 0` starts (the viewer feed writes its .rrd)."""
+    from services.plant.scenario import DEFAULT_SCENARIO
+    from services.up import service_commands
+
+    return set(service_commands("tcp/127.0.0.1:0", DEFAULT_SCENARIO, "realtime", "decel", None, 0,
+                                "run.mcap", rrd="run.rrd"))
 
 
 def children(pid: int) -> dict[str, int]:
-    """``{service: pid}`` of the `rover <service>` processes whose parent is ``pid``."""
+    """``{service: pid}`` of the `rover <service>` processes whose parent is ``pid`` (a child
+    between fork and exec still shows `rover up`'s own command line: it is named "up")."""
     found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -57,15 +76,28 @@ def sample(pid: int) -> tuple[float, float] | None:
 
 
 def measure(distance: float, warmup_s: float, interval_s: float) -> dict:
+    from services.lab.trials import free_endpoint
+
+    expected = expected_services()
+    endpoint = free_endpoint()  # the router's (rover up --port): the bare subscriber connects there
+    port = endpoint.rsplit(":", 1)[1]
     with tempfile.TemporaryDirectory() as tmp:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--grpc-port", "0",
-                               "--distance", str(distance), "--runs-dir", tmp, "--run-name", "footprint"],
+                               "--port", port, "--distance", str(distance), "--runs-dir", tmp,
+                               "--run-name", "footprint"],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        bare = None
         try:
             procs: dict[str, int] = {}
-            while "plant" not in procs and up.poll() is None:
+            while not expected <= procs.keys() and up.poll() is None:
                 procs = children(up.pid)
+                if "logger" in procs and bare is None:  # the router listens: the bare subscriber joins
+                    bare = subprocess.Popen([sys.executable, str(ROOT / "bench" / "echo.py"), "--connect",
+                                             endpoint, "--ping", "rover/ex1/imu", "--pong", ""])
                 time.sleep(0.1)
+            procs = {name: pid for name, pid in procs.items() if name in expected}
+            if bare is not None:
+                procs[BARE] = bare.pid
             time.sleep(warmup_s)
             first = {name: sample(pid) for name, pid in procs.items()}
             t0 = time.monotonic()
@@ -79,14 +111,20 @@ def measure(distance: float, warmup_s: float, interval_s: float) -> dict:
                 for name, s in now.items():
                     if s:
                         rss[name] = max(rss.get(name, 0.0), s[1])
-            output = up.communicate(timeout=120)[0]
+            output = up.communicate(timeout=600)[0]  # viz and the logger drain slowly under load
         finally:
             if up.poll() is None:
                 up.kill()
                 up.wait()
+            if bare is not None:
+                bare.terminate()
+                bare.wait(10)
     if up.returncode != 0:
         raise SystemExit(f"rover up failed ({up.returncode}):\n{output}")
     window = t1 - t0
+    missing = sorted(name for name in expected | {BARE} if not (first.get(name) and last.get(name)))
+    if missing:
+        raise SystemExit(f"not measured: {', '.join(missing)} (not running through the window)")
     if window <= 0:
         raise SystemExit("the run ended before the measurement window: give a longer --distance")
     result: dict = {"window_s": round(window, 2)}

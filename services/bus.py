@@ -347,9 +347,10 @@ class Bus:
         exception in the handler is reported the same way; it never reaches zenoh.
         """
         decoder = msgspec.msgpack.Decoder(type_)
+        exact = "*" not in key and "$" not in key  # every sample has this key: no per-sample str
 
         def on_sample(sample: zenoh.Sample) -> None:
-            sample_key = str(sample.key_expr)
+            sample_key = key if exact else str(sample.key_expr)
             try:
                 message = decoder.decode(sample.payload.to_bytes())
             except msgspec.DecodeError as exc:

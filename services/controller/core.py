@@ -250,6 +250,7 @@ class HeadingController:
         self.wheels = WheelSpeeds(rover, round(config.measure.wheel_delay_s * 1e9))
         self.pose_speed = PoseSpeed(round(config.measure.speed_window_s * 1e9))
         self.heading = HeadingEstimator(round(config.max_gap_s * 1e9), config.resync_after)
+        self.period_ns = config.period_ns  # the control period on the IMU clock [ns]
         self.samples = 0
         self.rejected = 0
         self.tick = 0
@@ -275,7 +276,7 @@ class HeadingController:
         self.samples += 1
         if self.heading.last_stamp_ns < newest:  # the timeline was taken back: tick on it
             self._last_tick_index = None
-        tick_index = imu.stamp_ns // self.config.period_ns
+        tick_index = imu.stamp_ns // self.period_ns
         if self._last_tick_index is not None and tick_index <= self._last_tick_index:
             return None
         self._last_tick_index = tick_index
