@@ -119,11 +119,32 @@ def specs(scenarios: Sequence[LawsScenario] = SCENARIOS, modes: Sequence[str] | 
             sweep["replicates"] = trials if trials is not None else sweep.get("replicates", 3)
             sweep["first_seed"] = first_seed if first_seed is not None else sweep.get("first_seed", 0)
         for param in spec["param"]:
+            if param["name"] == SOIL_PARAM:
+                param["together"] = _patch_sets(item.file, param["values"], file) or None
             if param["name"] == DISTANCE_PARAM:
                 param["values"] = [distance_m if distance_m is not None else item.distance_m]
             elif param["name"] == MODE_PARAM and modes:
                 param["values"] = list(modes)
         out.append(spec_from_dict(spec, f"{file} for {item.file}"))
+    return out
+
+
+def _patch_sets(scenario_file: str, soil_files: Sequence[str], origin: Path) -> dict[str, list[str]]:
+    """The soil patches of a scenario in the slip-sinkage set of each base soil file: patch
+    ``i``'s soil ``X.toml`` is ``X_<set>.toml`` (:func:`soil_set`), as a ``together`` path
+    of the soil param, so a set is one slip-sinkage law on every soil the rover meets. A set
+    file missing for a patch soil is a ConfigError naming it."""
+    from services.plant.scenario import load_scenario
+
+    out = {}
+    for i, patch in enumerate(load_scenario(scenario_file).terrain.patch):
+        stem = Path(patch.soil)
+        files = [str(stem.with_name(f"{stem.stem}_{soil_set(f)}{stem.suffix}")) for f in soil_files]
+        for f in files:
+            if not config_path(f).is_file():
+                raise ConfigError(f"{origin} for {scenario_file}: patch {i}'s soil {patch.soil} "
+                                  f"has no slip-sinkage set file {f}")
+        out[f"scenario.terrain.patch.{i}.soil"] = files
     return out
 
 

@@ -647,7 +647,7 @@ def run_sweep(spec: SweepSpec | str | Path, out: Path, engine: Engine | None = N
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
-        if old.get("spec") != spec.to_dict():
+        if not spec.same_as(old.get("spec")):
             raise ConfigError(f"{out}: holds the rows of another sweep spec ({old.get('spec_file')}); "
                               "a re-run resumes only the same spec: use another --out")
     started = time.monotonic()

@@ -23,6 +23,11 @@ A spec names a base scenario (and optionally a controller and a sensors file) an
     name = "controller.mode"
     values = ["decel", "kinematic"]    # a factor: every point is run with each value
 
+    [[param]]                          # a factor with paths that move with it: the i-th
+    name = "scenario.soil"             # value of each `together` path goes with the i-th value
+    values = ["soil/a_low.toml", "soil/a_high.toml"]
+    together = { "scenario.terrain.patch.0.soil" = ["soil/b_low.toml", "soil/b_high.toml"] }
+
 A path is ``<part>.<field>[.<field> ...]`` (list items by index: ``rover.wheel.0.radius``);
 the parts are :data:`TARGETS`: ``scenario`` (the ``[scenario]`` section: distance_m,
 start_yaw, soil_variation, soil, rover, calibration, ...), ``soil`` (the soil the scenario
@@ -109,7 +114,8 @@ Finite = Annotated[float, Meta(ge=-1e300, le=1e300)]
 class Param(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
     """One varied parameter: ``values`` (a factor), or ``range = [lo, hi]`` (sampled by
     lhs / random; for grid with ``count`` points, geometric with ``log``); ``unit``: its
-    unit, for the report (optional)."""
+    unit, for the report (optional); ``together``: other paths of a factor that take their
+    i-th value with its i-th (one more column each; not crossed)."""
 
     name: ParamName
     values: Annotated[list[Value], Meta(min_length=1, max_length=100_000)] | None = None
@@ -117,6 +123,7 @@ class Param(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=Tru
     count: Annotated[int, Meta(ge=1, le=100_000)] | None = None
     log: bool = False
     unit: Annotated[str, Meta(max_length=32)] = ""  # shown on the report's axes, e.g. "Pa"
+    together: dict[ParamName, list[Value]] | None = None  # paths set with ``values``, index by index
 
 
 class SweepSection(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
@@ -152,6 +159,14 @@ class SweepSpec(msgspec.Struct, kw_only=True, frozen=True):
     def to_dict(self) -> dict:
         """The spec as its file would hold it (the manifest records this)."""
         return msgspec.to_builtins(SweepFile(sweep=self.sweep, param=self.param))
+
+    def same_as(self, recorded: dict | None) -> bool:
+        """Whether a spec recorded by :meth:`to_dict` (a manifest's, perhaps of a version
+        without a later optional field) is this one."""
+        try:
+            return msgspec.convert(recorded, SweepFile) == SweepFile(sweep=self.sweep, param=self.param)
+        except msgspec.ValidationError:
+            return False
 
 
 class Setup(msgspec.Struct, frozen=True):
@@ -199,7 +214,8 @@ def spec_from_dict(data: dict, origin: str = "sweep spec") -> SweepSpec:
 
 
 def param_names(spec: SweepSpec) -> list[str]:
-    return [p.name for p in spec.param]
+    """Every path a trial's point sets: the params and their ``together`` paths, in order."""
+    return [name for p in spec.param for name in (p.name, *(p.together or {}))]
 
 
 def trial_seeds(spec: SweepSpec) -> list[int]:
@@ -221,11 +237,19 @@ def _checked(spec: SweepSpec) -> SweepSpec:
         raise _fail(spec, "[sweep] samples", "is for lhs / random (a grid has its values)")
     if s.method != "grid" and s.samples is None:
         raise _fail(spec, "[sweep] samples", f"method {s.method} needs `samples`")
-    names = [p.name for p in spec.param]
+    names = param_names(spec)
     for i, p in enumerate(spec.param):
         where = f"[[param]] {i} `{p.name}`"
-        if names.index(p.name) != i:
+        if names.count(p.name) > 1:
             raise _fail(spec, where, "is varied twice")
+        for name, values in (p.together or {}).items():
+            if names.count(name) > 1:
+                raise _fail(spec, where, f"`together` path `{name}` is varied twice")
+            if p.values is None or len(values) != len(p.values):
+                raise _fail(spec, where, f"`together` path `{name}` needs one value per value "
+                                         f"of `values` ({len(p.values or [])})")
+            if name.split(".")[0] not in TARGETS:
+                raise _fail(spec, where, f"`together` path `{name}`: no such part")
         if p.name.split(".")[0] not in TARGETS:
             raise _fail(spec, where, f"no such part `{p.name.split('.')[0]}` (one of "
                                      f"{', '.join(TARGETS)})")
@@ -249,16 +273,18 @@ def _checked(spec: SweepSpec) -> SweepSpec:
             raise _fail(spec, where, "`count` and `log` go with `range`")
     base = _base(spec)
     for i, p in enumerate(spec.param):  # each value against its field's type and bounds
-        where = f"{spec.origin}: [[param]] {i} `{p.name}`"
-        part, path = _split(p.name)
-        struct = _part(base, part)
-        _lookup(msgspec.to_builtins(struct), path, p.name, where)  # the field exists
-        type_ = _field_type(type(struct), path)
-        for value in (p.values if p.values is not None else p.range):
-            try:
-                msgspec.convert(_cast(type_, value), type_, strict=True)
-            except msgspec.ValidationError as exc:
-                raise ConfigError(f"{where} = {value!r}: {exc}") from None
+        paths = {p.name: p.values if p.values is not None else p.range} | (p.together or {})
+        for name, values in paths.items():
+            where = f"{spec.origin}: [[param]] {i} `{name}`"
+            part, path = _split(name)
+            struct = _part(base, part)
+            _lookup(msgspec.to_builtins(struct), path, name, where)  # the field exists
+            type_ = _field_type(type(struct), path)
+            for value in values:
+                try:
+                    msgspec.convert(_cast(type_, value), type_, strict=True)
+                except msgspec.ValidationError as exc:
+                    raise ConfigError(f"{where} = {value!r}: {exc}") from None
     n_points = math.prod(len(v) for v in _factor_values(spec).values()) * (s.samples or 1)
     if n_points * len(trial_seeds(spec)) > 10_000_000:
         raise _fail(spec, "[sweep]", f"{n_points} points x {len(trial_seeds(spec))} seeds is "
@@ -404,9 +430,13 @@ def resolve(spec: SweepSpec, point: dict[str, Any]) -> Setup:
 
 
 def _factor_values(spec: SweepSpec) -> dict[str, list]:
+    """Each factor's values; a factor with ``together`` paths takes dicts (path -> value)."""
     out = {}
     for p in spec.param:
-        if p.values is not None:
+        if p.values is not None and p.together:
+            out[p.name] = [{p.name: v} | {name: values[i] for name, values in p.together.items()}
+                           for i, v in enumerate(p.values)]
+        elif p.values is not None:
             out[p.name] = list(p.values)
         elif spec.sweep.method == "grid":
             lo, hi = p.range
@@ -439,14 +469,16 @@ def _draws(spec: SweepSpec) -> list[dict[str, float]]:
 
 def points(spec: SweepSpec) -> list[dict[str, Any]]:
     """Every parameter combination, in order (factors crossed, first slowest; draws last),
-    each a dict in the spec's param order."""
+    each a dict in the order of :func:`param_names`."""
     factors = _factor_values(spec)
     draws = _draws(spec)
-    order = [p.name for p in spec.param]
+    order = param_names(spec)
     out = []
     for combo in itertools.product(*factors.values()):
         for draw in draws:
-            point = dict(zip(factors, combo)) | draw
+            point = draw.copy()
+            for name, value in zip(factors, combo):
+                point.update(value if isinstance(value, dict) else {name: value})
             out.append({name: point[name] for name in order})
     return out
 
