@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from services.config import CONFIG_DIR, ConfigError
 from services.controller import measured_laws
 from services.lab.closed_loop import simulate
 from services.lab.laws_campaign import (COLUMNS, SCENARIOS, LawsScenario, entrapped, run_laws,
@@ -117,6 +119,28 @@ def test_every_scenario_makes_a_valid_spec_and_the_soil_sets_are_low_and_high():
         assert values["scenario.distance_m"] == [item.distance_m]
         assert sorted(soil_set(v) for v in values["scenario.soil"]) == ["high", "low"]
         assert len(values["controller.mode"]) >= 5
+
+
+def test_a_soil_set_is_one_slip_sinkage_law_on_the_patches_too():
+    for spec, item in zip(specs(), SCENARIOS):
+        soil = next(p for p in spec.param if p.name == "scenario.soil")
+        patches = load_scenario(item.file).terrain.patch
+        assert len(soil.together or {}) == len(patches)
+        for i, patch in enumerate(patches):
+            paired = soil.together[f"scenario.terrain.patch.{i}.soil"]
+            assert [soil_set(f) for f in paired] == [soil_set(f) for f in soil.values]
+            assert all(Path(f).stem.startswith(Path(patch.soil).stem) for f in paired)
+    assert any(p.terrain.patch for p in (load_scenario(i.file) for i in SCENARIOS))
+
+
+def test_a_patch_soil_without_its_set_files_is_refused_naming_it(tmp_path):
+    scenario = tmp_path / "patchy.toml"
+    text = (CONFIG_DIR / "scenarios" / "soft-patch.toml").read_text()
+    scenario.write_text(text.replace('soil = "soil/loose_sand_robomech2020.toml"',
+                                     'soil = "soil/lll_dry_sand.toml"'))
+    with pytest.raises(ConfigError, match=r"patch 0's soil soil/lll_dry_sand\.toml has no "
+                                          r"slip-sinkage set file soil/lll_dry_sand_low\.toml"):
+        specs([LawsScenario(str(scenario), 6.0)])
 
 
 def test_entrapment_is_one_definition_stuck_or_a_wheel_entrapped():

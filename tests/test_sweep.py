@@ -36,7 +36,7 @@ from services.config import CONFIG_DIR, ConfigError, override
 from services.lab.closed_loop import simulate_batch
 from services.lab.sweep import (METRIC_NAMES, Engine, cross_check, read_rows, run_sweep,
                                 trial_metrics)
-from services.lab.sweep_spec import expand, load_spec, points, spec_from_dict
+from services.lab.sweep_spec import expand, load_spec, param_names, points, spec_from_dict
 
 SCENARIO = "scenarios/paper.toml"
 
@@ -342,6 +342,47 @@ def test_sampled_specs_are_deterministic_within_their_ranges(method):
     assert all(0.5 <= k <= 6.0 and 0.004 <= g <= 0.02 for k, g in draws)
     if method == "lhs":  # one draw in each eighth of each range
         assert sorted(int((k - 0.5) / 5.5 * 8) for k, _ in draws) == list(range(8))
+
+
+def test_together_paths_take_their_factors_value_index_by_index_not_crossed():
+    s = spec(params=[{"name": "soil.friction_angle_deg", "values": [36.0, 39.0],
+                      "together": {"soil.cohesion": [10.0, 20.0], "controller.kp": [1.0, 2.0]}},
+                     {"name": "controller.mode", "values": ["decel", "open"]}])
+    assert param_names(s) == ["soil.friction_angle_deg", "soil.cohesion", "controller.kp",
+                              "controller.mode"]
+    assert points(s) == [{"soil.friction_angle_deg": phi, "soil.cohesion": c, "controller.kp": k,
+                          "controller.mode": m}
+                         for phi, c, k in ((36.0, 10.0, 1.0), (39.0, 20.0, 2.0))
+                         for m in ("decel", "open")]
+    trials = expand(s)
+    assert [(t.setup.soil.friction_angle_deg, t.setup.soil.cohesion, t.setup.controller.kp)
+            for t in trials] == [(36.0, 10.0, 1.0)] * 2 + [(39.0, 20.0, 2.0)] * 2
+    assert trials[2].values["soil.cohesion"] == 20.0  # a column of the rows
+
+
+@pytest.mark.parametrize("together, match", [
+    ({"soil.cohesion": [1.0]}, r"needs one value per value of `values` \(2\)"),
+    ({"soil.cohesion": [1.0, -1.0]}, r"`soil\.cohesion` = -1\.0: Expected `float` >= 0"),
+    ({"soil.friction_angle_deg": [1.0, 2.0]}, r"is varied twice"),
+    ({"terrain.x": [1.0, 2.0]}, r"no such part"),
+])
+def test_bad_together_paths_are_refused_naming_the_param(together, match):
+    with pytest.raises(ConfigError, match=match):
+        spec(params=[{"name": "soil.friction_angle_deg", "values": [36.0, 39.0],
+                      "together": together}])
+    with pytest.raises(ConfigError, match=r"needs one value per value of `values` \(0\)"):
+        spec("lhs", [{"name": "soil.cohesion", "range": [0.0, 1.0],
+                      "together": {"controller.kp": [1.0]}}], samples=2)
+
+
+def test_a_spec_recorded_without_an_optional_field_is_the_same_spec():
+    s = spec(params=[{"name": "controller.kp", "values": [1.0, 2.0]}])
+    recorded = s.to_dict()
+    for p in recorded["param"]:
+        del p["together"]  # a manifest of a version before `together`
+    assert s.same_as(recorded) and s.same_as(s.to_dict())
+    assert not s.same_as(spec(params=[{"name": "controller.kp", "values": [1.0]}]).to_dict())
+    assert not s.same_as(None) and not s.same_as({"sweep": 1})
 
 
 def test_an_int_field_gets_whole_values_and_rover_paths_reach_list_items():

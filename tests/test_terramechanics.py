@@ -137,6 +137,27 @@ def test_slip_sinkage_on_driving_slip_only_and_sets_differ_only_in_n1():
     assert SOIL == msgspec.structs.replace(SLIP_SETS["low"], name=SOIL.name)   # the default
 
 
+PATCH_SETS = {k: load_soil(f"soil/loose_sand_robomech2020_{k}.toml") for k in ("low", "high")}
+
+
+def test_the_patch_sands_sets_are_the_same_two_laws_fitted_on_it():
+    # the loose sand of the soft patches: n1 fitted as for the field sand, so each set is one
+    # law (Lyasko 2010 low, Ding et al. 2011 high) on every soil, not one n1 borrowed across soils
+    s = np.array([0.1, 0.2, 0.3, 0.4])
+    lyasko = (1 + s) / (1 - 0.5 * s)
+    np.testing.assert_allclose(_sinkage_ratio(PATCH_SETS["low"], s),
+                               np.broadcast_to(lyasko, (2, 4)), rtol=0.04)
+    high = _sinkage_ratio(PATCH_SETS["high"], [0.4, 0.6])
+    assert np.all((high[:, 0] > 2.4) & (high[:, 0] < 3.2) & (high[:, 1] > 3.0))  # Ding 2010: 3-7x
+    assert np.all(high > _sinkage_ratio(PATCH_SETS["low"], [0.4, 0.6]))
+    loose = load_soil("soil/loose_sand_robomech2020.toml")
+    for soil in PATCH_SETS.values():
+        assert msgspec.structs.replace(soil, name=loose.name, n1=loose.n1) == loose
+    assert loose == msgspec.structs.replace(PATCH_SETS["low"], name=loose.name)   # the default
+    # the same law gives another slope on another soil: borrowing the field's n1 would not do
+    assert PATCH_SETS["low"].n1 > 1.3 * SLIP_SETS["low"].n1
+
+
 def test_reece_form_is_bekker_at_zero_slip_and_softer_when_driven():
     # at s <= 0 sigma = (kc/b + kphi) z^n0 exactly (Bekker); driven, (z/b)^(n1 s) < 1 softens
     z, s = 0.015, 0.4

@@ -6,7 +6,9 @@ baselines, a hybrid of anchoring and torque vectoring; its state of the art: EKF
 estimators. This campaign runs every law of services.controller.laws.LAWS (decel,
 kinematic, open, hybrid, dynamic-vref, slip-ekf) on each scenario of :data:`SCENARIOS`
 with both bracketing slip-sinkage sets of the terramechanics (the ``soil_set`` low and high:
-configs/soil/sagamihara_silica_sand_low.toml, _high.toml) and the same trial seeds, with
+configs/soil/sagamihara_silica_sand_low.toml, _high.toml; a scenario's soft patches take
+their soil's file of the same set, e.g. loose_sand_robomech2020_high.toml, as ``together``
+paths of the soil param: one slip-sinkage law on every soil) and the same trial seeds, with
 the same gains and parameters everywhere (nothing is tuned per scenario or per law).
 
 It runs on the sweep engine (services.lab.sweep): the base spec configs/sweeps/laws.toml is
@@ -141,9 +143,11 @@ def _patch_sets(scenario_file: str, soil_files: Sequence[str], origin: Path) -> 
         stem = Path(patch.soil)
         files = [str(stem.with_name(f"{stem.stem}_{soil_set(f)}{stem.suffix}")) for f in soil_files]
         for f in files:
-            if not config_path(f).is_file():
+            try:
+                config_path(f)
+            except ConfigError:
                 raise ConfigError(f"{origin} for {scenario_file}: patch {i}'s soil {patch.soil} "
-                                  f"has no slip-sinkage set file {f}")
+                                  f"has no slip-sinkage set file {f}") from None
         out[f"scenario.terrain.patch.{i}.soil"] = files
     return out
 
