@@ -6,7 +6,9 @@ baselines, a hybrid of anchoring and torque vectoring; its state of the art: EKF
 estimators. This campaign runs every law of services.controller.laws.LAWS (decel,
 kinematic, open, hybrid, dynamic-vref, slip-ekf) on each scenario of :data:`SCENARIOS`
 with both bracketing slip-sinkage sets of the terramechanics (the ``soil_set`` low and high:
-configs/soil/sagamihara_silica_sand_low.toml, _high.toml) and the same trial seeds, with
+configs/soil/sagamihara_silica_sand_low.toml, _high.toml; a scenario's soft patches take
+their soil's file of the same set, e.g. loose_sand_robomech2020_high.toml, as ``together``
+paths of the soil param: one slip-sinkage law on every soil) and the same trial seeds, with
 the same gains and parameters everywhere (nothing is tuned per scenario or per law).
 
 It runs on the sweep engine (services.lab.sweep): the base spec configs/sweeps/laws.toml is
@@ -119,11 +121,34 @@ def specs(scenarios: Sequence[LawsScenario] = SCENARIOS, modes: Sequence[str] | 
             sweep["replicates"] = trials if trials is not None else sweep.get("replicates", 3)
             sweep["first_seed"] = first_seed if first_seed is not None else sweep.get("first_seed", 0)
         for param in spec["param"]:
+            if param["name"] == SOIL_PARAM:
+                param["together"] = _patch_sets(item.file, param["values"], file) or None
             if param["name"] == DISTANCE_PARAM:
                 param["values"] = [distance_m if distance_m is not None else item.distance_m]
             elif param["name"] == MODE_PARAM and modes:
                 param["values"] = list(modes)
         out.append(spec_from_dict(spec, f"{file} for {item.file}"))
+    return out
+
+
+def _patch_sets(scenario_file: str, soil_files: Sequence[str], origin: Path) -> dict[str, list[str]]:
+    """The soil patches of a scenario in the slip-sinkage set of each base soil file: patch
+    ``i``'s soil ``X.toml`` is ``X_<set>.toml`` (:func:`soil_set`), as a ``together`` path
+    of the soil param, so a set is one slip-sinkage law on every soil the rover meets. A set
+    file missing for a patch soil is a ConfigError naming it."""
+    from services.plant.scenario import load_scenario
+
+    out = {}
+    for i, patch in enumerate(load_scenario(scenario_file).terrain.patch):
+        stem = Path(patch.soil)
+        files = [str(stem.with_name(f"{stem.stem}_{soil_set(f)}{stem.suffix}")) for f in soil_files]
+        for f in files:
+            try:
+                config_path(f)
+            except ConfigError:
+                raise ConfigError(f"{origin} for {scenario_file}: patch {i}'s soil {patch.soil} "
+                                  f"has no slip-sinkage set file {f}") from None
+        out[f"scenario.terrain.patch.{i}.soil"] = files
     return out
 
 
