@@ -52,6 +52,8 @@ DEFAULT_RATES = [20_000, 30_000, 40_000, 50_000, 60_000, 70_000, 80_000, 100_000
 QUEUE = 10_000  # the logger's queue in the bench: a writer slower than the rate overflows it in
 # a few seconds instead of catching up after the trial (the default queue is 200,000)
 ACHIEVED_MIN = 0.97  # a trial counts only if at least this share of the offered rate was put
+SETTLED_CPU_S = 0.2  # a logger using less CPU than this in a second has written what it got
+# (idle it polls its queue: a few % of a core on a loaded machine)
 CYCLES = 500  # distinct cycles of the traffic (10 s of a run at 200 Hz), then they repeat
 
 
@@ -222,9 +224,9 @@ def cpu_per_message(endpoint: str, cycle, messages: int, workdir: Path) -> dict:
                     with zenoh.open(zenoh_client(endpoint)) as session:
                         offer(session, cycle, 10 * n, n / (10 * n))  # as fast as it goes
                 before = -1.0
-                while cpu_seconds(proc.pid) - before > 0.05:  # until it has taken them (idle: ~0.02 s/s)
+                while cpu_seconds(proc.pid) - before > SETTLED_CPU_S:  # until it has taken them
                     before = cpu_seconds(proc.pid)
-                    time.sleep(2.0)
+                    time.sleep(1.0)
             proc.send_signal(signal.SIGINT)
             _, status, usage = os.wait4(proc.pid, 0)
             proc.returncode = os.waitstatus_to_exitcode(status)

@@ -34,6 +34,10 @@ __all__ = [
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 FAULT_REPORT_INTERVAL_S = 0.05  # at most one fault message per code per interval [s]
+# Samples a polled subscription (Bus.subscribe_polled) holds before its session waits for
+# the reader: chosen to cover about 10 ms at 100,000 msg/s, so a reader that takes them in
+# batches never makes the session wait.
+POLLED_CAPACITY = 4096
 CLIENT_CONNECT_TIMEOUT_S = 10.0  # a client waits this long for its router at start-up [s]
 # The largest message a session accepts [bytes]: the stack's largest is about 1 KB (a Truth
 # of six wheels, a Fault with a long reason); one zenoh batch. Bigger ones are dropped on
@@ -372,6 +376,27 @@ class Bus:
                 self.reject("handler", f"{type(exc).__name__}: {exc}", str(sample.key_expr))
 
         self._closables.append(self._session.declare_subscriber(key, on_sample))
+
+    def subscribe_polled(self, key: str, capacity: int = POLLED_CAPACITY) -> Callable[[int], list[tuple[bytes, str]]]:
+        """A subscription read by the caller's own thread: ``take(n)`` returns at once the
+        first ``n`` (at most) samples waiting, as ``(payload, key)``, oldest first ([] when
+        none). No callback thread: samples wait in zenoh's FIFO of ``capacity`` samples, and
+        a full FIFO holds the session's receiving (back-pressure) until ``take`` is called.
+        Call ``take`` only before the bus is closed."""
+        sub = self._session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._closables.append(sub)
+        try_recv = sub.try_recv
+
+        def take(n: int) -> list[tuple[bytes, str]]:
+            out = []
+            for _ in range(n):
+                sample = try_recv()
+                if sample is None:
+                    break
+                out.append((sample.payload.to_bytes(), str(sample.key_expr)))
+            return out
+
+        return take
 
     def reject(self, code: str, reason: str, key: str = "") -> None:
         """Count a rejected input and report it on the fault key."""

@@ -71,21 +71,31 @@ class Holes:
         """A message ``seq`` on ``key`` arrived at ``now_s`` [s]: how many messages before it
         were lost (0: none; the hole is reported at the next :meth:`tick`)."""
         with self._lock:
-            s = self._streams.get((key, publisher))
-            if s is None:
-                self._streams[(key, publisher)] = _Stream(seq + 1)
-                return 0
-            if seq < s.next_seq:  # a new publisher on the key (a restart), or a duplicate
-                if seq + 1 < s.next_seq:
-                    self.restarts[key] = self.restarts.get(key, 0) + 1
-                s.next_seq = seq + 1
-                return 0
-            lost, s.next_seq = seq - s.next_seq, seq + 1
-            if lost:
-                self.totals[key] = self.totals.get(key, 0) + lost
-                self.holes[key] = self.holes.get(key, 0) + 1
-                self._new[key] = self._new.get(key, 0) + lost
-            return lost
+            return self._seen(key, seq, publisher)
+
+    def on_messages(self, messages, now_s: float) -> None:
+        """:meth:`on_message` for each ``(key, seq, publisher)`` of ``messages``, in order,
+        all arrived at ``now_s`` [s] (one lock for all)."""
+        with self._lock:
+            for key, seq, publisher in messages:
+                self._seen(key, seq, publisher)
+
+    def _seen(self, key: str, seq: int, publisher: str) -> int:
+        s = self._streams.get((key, publisher))
+        if s is None:
+            self._streams[(key, publisher)] = _Stream(seq + 1)
+            return 0
+        if seq < s.next_seq:  # a new publisher on the key (a restart), or a duplicate
+            if seq + 1 < s.next_seq:
+                self.restarts[key] = self.restarts.get(key, 0) + 1
+            s.next_seq = seq + 1
+            return 0
+        lost, s.next_seq = seq - s.next_seq, seq + 1
+        if lost:
+            self.totals[key] = self.totals.get(key, 0) + lost
+            self.holes[key] = self.holes.get(key, 0) + 1
+            self._new[key] = self._new.get(key, 0) + lost
+        return lost
 
     def link(self, up: bool, now_s: float) -> None:
         """The link to the router went ``up`` or down at ``now_s`` [s]."""

@@ -1,8 +1,10 @@
 """`rover logger`: record everything on ``rover/<id>/**`` into one MCAP file per run.
 
-The zenoh callback only appends ``(payload, key, receive time)`` to a queue bounded in
-samples and in bytes; a writer thread converts MessagePack to JSON and writes
-(:class:`~services.logger.mcaplog.LogWriter`). A full queue drops the sample, counts it and
+There is no callback thread: the writer thread takes the samples from the subscription
+itself (``Bus.subscribe_polled``, up to PULL_BATCH at once), appends ``(payload, key,
+receive time)`` to a queue bounded in samples and in bytes, and converts MessagePack to JSON
+and writes from it (:class:`~services.logger.mcaplog.LogWriter`), taking again every few
+hundred messages: one Python thread per message instead of a hand-over between two. A full queue drops the sample, counts it and
 reports it as a ``queue_overflow`` fault; a payload that does not decode is recorded raw,
 counted and reported (``decode``, ``nonfinite``, ``unknown_key``); a key past the channel cap
 is counted and reported (``channel_overflow``). SIGINT/SIGTERM finish the file (index and
@@ -63,6 +65,7 @@ ITEM_OVERHEAD = 200  # bytes a queued sample costs beside its payload and key (t
 STOP_TIMEOUT_S = 20.0  # on SIGINT: write the queue for at most this long, then the index [s]
 SERVICE = "logger"
 HOLE_CHECK_S = 0.1  # how often silent keys are looked for [s]
+PULL_BATCH = 1024  # samples the writer thread takes from the subscription at once
 
 
 class _Seq(msgspec.Struct):
@@ -132,8 +135,9 @@ def open_run(out: str | None, directory: str | None, run: str | None,
 class Recorder:
     """The logger's queue and writer thread around a :class:`LogWriter`.
 
-    ``on_sample(payload, key)`` is the subscription handler (zenoh's thread): it stamps the
-    receive time and enqueues. ``fault(code, reason, key, count, force=False)`` reports
+    With ``take`` (``Bus.subscribe_polled``) the writer thread takes the samples itself;
+    ``on_sample(payload, key)`` enqueues one (a test, or a callback): both stamp the receive
+    time, count holes and enqueue. ``fault(code, reason, key, count, force=False)`` reports
     drops, undecodable payloads, channel overflow and write errors (``Bus.fault`` in the
     service). An OSError of the file ends the recording: ``failure`` holds it, nothing more
     is written or accepted, and ``on_failure(exc)`` is called from the writer thread.
@@ -141,7 +145,7 @@ class Recorder:
 
     def __init__(self, writer: LogWriter | None, fault=None, capacity: int = QUEUE_CAPACITY,
                  capacity_bytes: int = QUEUE_BYTES, on_failure=None, runs: RunLog | None = None,
-                 holes: Holes | None = None):
+                 holes: Holes | None = None, take=None):
         self.writer = writer  # None between the runs of `--serve` (runs)
         self.last_writer = writer  # the newest file's writer, for the summary
         self.runs = runs
@@ -152,7 +156,9 @@ class Recorder:
         self._worker = QueueWorker(self._write, capacity, "mcap-writer", tick=self._tick,
                                    on_drops=self._report_drops, on_error=self._report_error,
                                    finish=self._finish, capacity_bytes=capacity_bytes,
-                                   size=_item_size, fatal=(OSError,), on_fatal=self._failed)
+                                   size=_item_size, fatal=(OSError,), on_fatal=self._failed,
+                                   pull=None if take is None else self._pull)
+        self._take = take
         self.capacity = capacity
         self.capacity_bytes = capacity_bytes
 
@@ -183,14 +189,30 @@ class Recorder:
         return self._worker.failure
 
     def on_sample(self, payload: bytes, key: str) -> None:
-        """The zenoh callback: count holes, enqueue ``(payload, key, receive time)`` or count a drop."""
-        self._worker.put((payload, key, time.time_ns()))
-        try:
-            m = _SEQ.decode(payload)
-        except msgspec.DecodeError:
-            return  # recorded raw and reported by the writer
-        if m.seq >= 0:
-            self.holes.on_message(key, m.seq, time.monotonic(), m.service)
+        """A sample has arrived: count holes, enqueue ``(payload, key, receive time)`` or count a drop."""
+        self._arrived([(payload, key)], time.time_ns(), time.monotonic())
+
+    def _arrived(self, samples: list[tuple[bytes, str]], receive_ns: int, now_s: float) -> None:
+        """Samples ``(payload, key)`` arrived at ``receive_ns`` (``now_s`` monotonic): queued in
+        order (or counted as drops), every message's seq counted for holes."""
+        self._worker.put_many([(payload, key, receive_ns) for payload, key in samples])
+        seqs, decode = [], _SEQ.decode
+        for payload, key in samples:
+            try:
+                m = decode(payload)
+            except msgspec.DecodeError:
+                continue  # recorded raw and reported by the writer
+            if m.seq >= 0:
+                seqs.append((key, m.seq, m.service))
+        self.holes.on_messages(seqs, now_s)
+
+    def _pull(self) -> int:
+        """The writer thread takes what has arrived on the subscription (``take``, services.bus
+        Bus.subscribe_polled), all received at this pull's time; returns how many."""
+        samples = self._take(PULL_BATCH)
+        if samples:
+            self._arrived(samples, time.time_ns(), time.monotonic())
+        return len(samples)
 
     def check_holes(self, now_s: float) -> None:
         """Report holes (services.logger.holes) as a ``log_hole`` fault: active while
@@ -405,9 +427,11 @@ def main(args: argparse.Namespace) -> int:
                     print(f"logger: LOST: {_errno_name(exc)} ({exc}) writing {exc.filename or args.out}: "
                           "nothing recorded", file=sys.stderr, flush=True)
                     return 1
+            # no callback thread: the writer thread takes the samples itself (one thread, no
+            # hand-over per sample)
+            take = bus.subscribe_polled(bus.keys.all)
             recorder = Recorder(writer, fault, args.queue, args.queue_bytes, on_failure=failed,
-                                runs=runs).start()
-            bus.subscribe_raw(bus.keys.all, recorder.on_sample)
+                                runs=runs, take=take).start()
             # the router's token: gone while the link to it is down (a hole that lasts)
             bus.watch_alive(lambda _, up: recorder.holes.link(up, time.monotonic()), bus.keys.alive("router"))
             bus.alive()

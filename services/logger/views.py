@@ -21,10 +21,6 @@ PATH_PUBLISH_NS = 1_000_000_000  # the path is written every 1 s of it
 PATH_MAX_POSES = 2000  # then every other pose is dropped (a long run keeps its whole shape)
 
 
-def _num(v: float) -> bytes:
-    return repr(v).encode()
-
-
 class TruthViews:
     """The derived views of one run's truth stream (it keeps the path driven so far)."""
 
@@ -39,9 +35,10 @@ class TruthViews:
         stamp = truth.stamp_ns
         sec, nsec = divmod(stamp, 1_000_000_000)
         x, y, yaw = truth.pose.x, truth.pose.y, truth.pose.yaw
+        # %r of a float is its repr: the shortest text that reads back as the same float
         tf = (b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"world","child_frame_id":"base_link",'
-              b'"translation":{"x":%s,"y":%s,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}'
-              % (sec, nsec, *(_num(v) for v in (x, y, math.sin(yaw / 2), math.cos(yaw / 2)))))
+              b'"translation":{"x":%r,"y":%r,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}'
+              % (sec, nsec, x, y, math.sin(yaw / 2), math.cos(yaw / 2)))
         views = [("tf", "foxglove.FrameTransform", tf, truth.seq & 0xFFFFFFFF)]
         if self._path_next_ns is None or stamp >= self._path_next_ns:
             self._path.append((x, y, yaw))
@@ -50,8 +47,8 @@ class TruthViews:
                 self._path = self._path[::2]
         if self._path_publish_ns is None or stamp >= self._path_publish_ns or truth.done:
             self._path_publish_ns = stamp + PATH_PUBLISH_NS
-            poses = b",".join(b'{"position":{"x":%s,"y":%s,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}'
-                              % tuple(_num(v) for v in (px, py, math.sin(pyaw / 2), math.cos(pyaw / 2)))
+            poses = b",".join(b'{"position":{"x":%r,"y":%r,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}'
+                              % (px, py, math.sin(pyaw / 2), math.cos(pyaw / 2))
                               for px, py, pyaw in self._path)
             path = b'{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"world","poses":[%s]}' % (sec, nsec, poses)
             views.append(("path", "foxglove.PosesInFrame", path, 0))

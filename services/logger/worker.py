@@ -24,6 +24,7 @@ __all__ = ["QueueWorker"]
 
 IDLE_SLEEP_S = 0.002  # the thread polls an empty queue this often [s]
 TICK_EVERY = 1024  # items between two ticks while the queue is busy
+PULL_EVERY = 256  # with a pull: items handled between two pulls (a few ms of work)
 
 
 class QueueWorker:
@@ -31,7 +32,10 @@ class QueueWorker:
     ``capacity_bytes`` of ``size(item)``) waiting.
 
     ``on_error(exc)`` is called for an exception in ``handle`` or ``tick`` (the item is
-    skipped); ``finish()`` runs in the thread after the last item on :meth:`stop`.
+    skipped); ``finish()`` runs in the thread after the last item on :meth:`stop`. With
+    ``pull``, the thread also fetches the items itself: ``pull()`` puts what has arrived
+    (through :meth:`put`, so the bounds and counts hold) and returns how many it took; it is
+    called between batches of PULL_EVERY items, and until it takes none once stopping.
     """
 
     def __init__(self, handle: Callable, capacity: int, name: str = "worker",
@@ -41,7 +45,8 @@ class QueueWorker:
                  finish: Callable[[], None] | None = None,
                  capacity_bytes: int | None = None, size: Callable[[object], int] | None = None,
                  fatal: tuple[type[BaseException], ...] = (),
-                 on_fatal: Callable[[BaseException], None] | None = None):
+                 on_fatal: Callable[[BaseException], None] | None = None,
+                 pull: Callable[[], int] | None = None):
         if (capacity_bytes is None) != (size is None):
             raise ValueError("capacity_bytes and size go together")
         self.capacity = capacity
@@ -55,34 +60,45 @@ class QueueWorker:
         self._handle, self._tick, self._finish = handle, tick, finish
         self._on_drops, self._on_error, self._on_fatal = on_drops, on_error, on_fatal
         self._size = size
+        self._pull = pull
         self._fatal = fatal
         self._queue: collections.deque = collections.deque()
         self._lock = threading.Lock()  # put() may be called from several zenoh threads
         self._bytes_in = 0  # sizes accepted (under the lock)
         self._bytes_out = 0  # sizes taken by the worker (its thread only)
         self._stopping = threading.Event()
+        self._stop_asked = threading.Event()  # stop() was called (with a pull: the last one is due)
         self._deadline: float | None = None  # monotonic time after which stop() stops draining
         self._reported_drops = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
     def put(self, item) -> bool:
         """Enqueue ``item`` (any thread); False if it was not (full, stopping or failed)."""
+        return self.put_many((item,)) == 1
+
+    def put_many(self, items) -> int:
+        """Enqueue ``items`` in order, each as :meth:`put` would (one lock for all); how
+        many were enqueued."""
+        queue, size, taken = self._queue, self._size, 0
         with self._lock:
             if self._stopping.is_set():
-                self.late += 1
-                return False
-            self.received += 1
-            if len(self._queue) >= self.capacity:
-                self.dropped += 1
-                return False
-            if self._size is not None:
-                n = self._size(item)
-                if self._bytes_in - self._bytes_out + n > self.capacity_bytes:
+                self.late += len(items)
+                return 0
+            self.received += len(items)
+            for item in items:
+                if len(queue) >= self.capacity:
                     self.dropped += 1
-                    return False
-                self._bytes_in += n
-            self._queue.append(item)
-            return True
+                    continue
+                n = 0
+                if size is not None:
+                    n = size(item)
+                    if self._bytes_in - self._bytes_out + n > self.capacity_bytes:
+                        self.dropped += 1
+                        continue
+                    self._bytes_in += n
+                queue.append((item, n))  # its size with it: counted out without a second call
+                taken += 1
+        return taken
 
     @property
     def backlog(self) -> int:
@@ -102,12 +118,15 @@ class QueueWorker:
         self._stopping.set()
 
     def stop(self, timeout_s: float = 60.0, grace_s: float = 5.0) -> bool:
-        """Refuse new items, handle what is queued for at most ``timeout_s`` (the rest is
-        discarded and counted), run ``finish`` and join the thread (``grace_s`` more for
-        ``finish``). True if the thread has ended."""
+        """Refuse new items (with ``pull``: after one last pull of what has arrived), handle
+        what is queued for at most ``timeout_s`` (the rest is discarded and counted), run
+        ``finish`` and join the thread (``grace_s`` more for ``finish``). True if the thread
+        has ended."""
         with self._lock:
-            self._stopping.set()
             self._deadline = time.monotonic() + timeout_s
+            self._stop_asked.set()
+            if self._pull is None:
+                self._stopping.set()
         if self._thread.is_alive():
             self._thread.join(timeout_s + grace_s)
         elif self._thread.ident is None:  # never started: drain here
@@ -128,22 +147,24 @@ class QueueWorker:
 
     def _discard(self) -> None:
         while self._queue:
-            item = self._queue.popleft()
-            if self._size is not None:
-                self._bytes_out += self._size(item)
+            self._bytes_out += self._queue.popleft()[1]
             self.discarded += 1
 
     def _work(self) -> None:
-        queue, handle, size = self._queue, self._handle, self._size
+        queue, handle, pull = self._queue, self._handle, self._pull
         n = 0
         while True:
-            while queue:
+            pulled = pull() if pull is not None else 0
+            if pull is not None and self._stop_asked.is_set() and not self._stopping.is_set():
+                self._stopping.set()  # that was the last pull: later items are late
+            batch = PULL_EVERY if pull is not None else -1  # without a pull: the whole queue
+            while queue and batch:
+                batch -= 1
                 if self._deadline is not None and time.monotonic() > self._deadline:
                     self._discard()  # stop()'s deadline: counted, then finish
                     break
-                item = queue.popleft()
-                if size is not None:
-                    self._bytes_out += size(item)
+                item, n_bytes = queue.popleft()
+                self._bytes_out += n_bytes
                 try:
                     handle(item)
                 except self._fatal:
@@ -155,8 +176,10 @@ class QueueWorker:
                 n += 1
                 if n % TICK_EVERY == 0:
                     self._housekeeping(False)
+            if queue or (pulled and not self._stopping.is_set()):
+                continue  # more to pull or to handle
             self._housekeeping(False)
-            if self._stopping.is_set() and not queue:
+            if self._stopping.is_set():
                 break
             time.sleep(IDLE_SLEEP_S)
         self._housekeeping(True)
