@@ -262,3 +262,52 @@ def test_a_logger_on_a_full_disk_reports_drops_its_token_and_exits_non_zero(tmp_
     assert len(recovered) >= flushed > 0  # everything the logger said was in the file
     got = [m.message.seq for m in recovered if isinstance(m.message, Imu)]
     assert got == list(range(len(got)))  # a prefix of what was sent
+
+
+# -- the intake: the writer thread takes the samples itself ------------------------------------
+def test_the_writer_thread_takes_every_sample_itself_in_order_and_counts_holes():
+    """Recorder(take=...): no callback; every sample taken is written in order, a seq gap is
+    a hole, and what waits when it stops gets one last take (later ones are late)."""
+    sent = [i for i in range(5000) if i not in range(2000, 2010)]  # 10 lost on the way
+    waiting = [(ENC.encode(imu(i)), KEYS.imu) for i in sent]
+    taken = []
+
+    def take(n: int):
+        batch, waiting[:n] = waiting[:n], []
+        taken.append(len(batch))
+        return batch
+
+    buf = io.BytesIO()
+    rec = Recorder(LogWriter(buf, KEYS), take=take).start()
+    assert wait_until(lambda: not waiting, timeout=30)
+    waiting.append((ENC.encode(imu(5000)), KEYS.imu))  # there when it stops: taken once more
+    assert rec.stop(10.0)
+    waiting.append((ENC.encode(imu(5001)), KEYS.imu))
+    assert rec._pull() == 1 and rec.late == 1  # after the stop: counted, not written
+    assert max(taken) <= 1024 and (rec.received, rec.dropped) == (len(sent) + 1, 0)
+    assert rec.holes.lost == 10
+    got = [m.message.seq for m in read_log(_finished(buf))]
+    assert got == sent + [5000]
+
+
+def _finished(buf: io.BytesIO):
+    import tempfile
+    from pathlib import Path
+    path = Path(tempfile.mkdtemp()) / "log.mcap"
+    path.write_bytes(buf.getvalue())
+    return path
+
+
+def test_a_polled_subscription_gives_the_bus_samples_in_order(router):
+    from services.bus import Bus, BusConfig
+
+    with Bus(BusConfig(connect=[router]), "reader") as reader, Bus(BusConfig(connect=[router]), "writer") as writer:
+        take = reader.subscribe_polled(reader.keys.all, capacity=64)
+        pub = writer.publisher(writer.keys.imu, reliable_block=True)
+        time.sleep(0.5)  # the subscription reaches the writer through the router
+        got: list[tuple[bytes, str]] = []
+        for i in range(50):
+            pub.put(imu(i))
+        assert wait_until(lambda: got.extend(take(16)) or len(got) >= 50, timeout=10)
+        assert [msgspec.msgpack.decode(p, type=Imu).seq for p, _ in got] == list(range(50))
+        assert {k for _, k in got} == {writer.keys.imu} and take(16) == []

@@ -154,9 +154,10 @@ class QueueWorker:
         queue, handle, pull = self._queue, self._handle, self._pull
         n = 0
         while True:
+            last = self._stop_asked.is_set()  # asked before this pull began: it is the last
             pulled = pull() if pull is not None else 0
-            if pull is not None and self._stop_asked.is_set() and not self._stopping.is_set():
-                self._stopping.set()  # that was the last pull: later items are late
+            if pull is not None and last and not self._stopping.is_set():
+                self._stopping.set()  # later items are late
             batch = PULL_EVERY if pull is not None else -1  # without a pull: the whole queue
             while queue and batch:
                 batch -= 1
