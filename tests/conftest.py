@@ -20,6 +20,14 @@ for _name, _value in (("CI", "1"), ("TELEMETRY_ENABLED", "false"), ("RERUN_TELEM
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def terminal_sigint() -> None:
+    """A ``preexec_fn``: the child gets SIGINT as from a terminal (the default action, so
+    Python raises KeyboardInterrupt), whatever this test run inherited; a shell runs a
+    background job, a CI started with ``&`` for one, with SIGINT ignored, and an ignored
+    signal stays ignored across exec."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

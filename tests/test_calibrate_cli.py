@@ -28,7 +28,7 @@ from services.lab import calibrate
 from services.lab.calibration_target import PAPER_TARGET, load_target
 from services.lab.paper import CALIBRATION_ROW, CALIBRATION_SPEED
 from services.plant.calibration import load_calibration
-from tests.conftest import wait_until
+from tests.conftest import terminal_sigint, wait_until
 
 SHIPPED = CONFIG_DIR / "calibration" / "paper.toml"
 TINY = ["--serial", "--max-evals", "1", "--distance", "1", "--seeds", "0", "--quiet"]
@@ -185,7 +185,8 @@ def test_ctrl_c_writes_the_best_set_of_the_evaluations_done_and_says_so(tmp_path
     with out_log.open("w") as stdout:
         proc = subprocess.Popen([sys.executable, "-m", "services.cli", "calibrate", "--serial",
                                  "--max-evals", "40", "--distance", "1", "--seeds", "0"],
-                                cwd=tmp_path, stdout=stdout, stderr=subprocess.PIPE, text=True)
+                                cwd=tmp_path, stdout=stdout, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=terminal_sigint)
         try:  # two evaluations printed: then a Ctrl-C
             assert wait_until(lambda: out_log.read_text().count("J=") >= 2, timeout=120)
             proc.send_signal(signal.SIGINT)

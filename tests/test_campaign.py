@@ -17,7 +17,7 @@ from services.sensors.config import default_ft
 from services.lab.report import TABLE_COLUMNS
 from services.rover import load_rover
 from services.sensors.models import wheel_force
-from tests.conftest import wait_until
+from tests.conftest import terminal_sigint, wait_until
 
 EX1 = load_rover("rovers/ex1.toml")  # the default scenario's rover
 
@@ -79,7 +79,8 @@ def test_ctrl_c_keeps_what_is_done_reportable_and_the_same_command_resumes(tmp_p
     out = tmp_path / "cancelled"
     command = [sys.executable, "-m", "services.cli", "campaign", "paper", "--out", str(out),
                "--speeds", "0.5", "--trials", "3", "--modes", "open", "--jobs", "1", "--distance", "1.5"]
-    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=terminal_sigint)
     try:  # trial 1 started (its lane opened its log): trial 0 is done
         assert wait_until(lambda: (out / "logs" / "open-v050-t1.mcap").exists(), timeout=120)
         proc.send_signal(signal.SIGINT)

@@ -37,6 +37,7 @@ from services.lab.closed_loop import simulate_batch
 from services.lab.sweep import (METRIC_NAMES, Engine, cross_check, read_rows, run_sweep,
                                 trial_metrics)
 from services.lab.sweep_spec import expand, load_spec, param_names, points, spec_from_dict
+from tests.conftest import terminal_sigint
 
 SCENARIO = "scenarios/paper.toml"
 
@@ -174,7 +175,7 @@ def test_ctrl_c_exits_130_and_loses_no_finished_row(engine, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "sweep", str(spec), "--out", str(out),
                              "--scheduler", engine.address, "--check", "0", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=terminal_sigint)
     try:
         deadline = time.monotonic() + 120
         while not glob.glob(str(out / "parts" / "part-*.parquet")):
