@@ -248,15 +248,29 @@ def run_lanes(todo: list[Trial], jobs: int, endpoint: str, scenario: str | Calla
         if lane is not None:
             lane.close()
 
-    threads = [threading.Thread(target=work, args=(k,), name=f"lane{k}") for k in range(min(jobs, len(todo)))]
+    # each lane says when it is done: Thread.join is not used to wait, because a Ctrl-C that
+    # interrupts a join marks the still-running thread as stopped in CPython 3.11 (the
+    # bpo-45274 handling in Thread._wait_for_tstate_lock), and the interpreter then exits
+    # under a lane still closing its zenoh session (abort: "exception not rethrown")
+    lanes_done = [threading.Event() for _ in range(min(jobs, len(todo)))]
+
+    def lane_thread(k: int) -> None:
+        try:
+            work(k)
+        finally:
+            lanes_done[k].set()
+
+    threads = [threading.Thread(target=lane_thread, args=(k,), name=f"lane{k}") for k in range(len(lanes_done))]
     for thread in threads:
         thread.start()
     try:
-        for thread in threads:
-            while thread.is_alive():  # in slices: a Ctrl-C reaches this thread at once
-                thread.join(0.2)
+        for done in lanes_done:
+            while not done.wait(0.2):  # in slices: a Ctrl-C reaches this thread at once
+                pass
     except BaseException:  # Ctrl-C: the lanes stop their runs and their services
         cancel.set()
-        for thread in threads:
-            thread.join()
+        for done in lanes_done:
+            done.wait()
         raise
+    for thread in threads:
+        thread.join()
