@@ -217,7 +217,8 @@ def run_lanes(todo: list[Trial], jobs: int, endpoint: str, scenario: str | Calla
               out: Path, rover: str, distance_m: float | None, cancel: threading.Event,
               on_done: Callable[[Trial], None], extra_plant: Sequence[str] = ()) -> None:
     """Run ``todo`` on ``jobs`` lanes (:class:`Lane`, ``lane<k>``), each taking the next
-    trial when its last one ends; ``on_done(trial)`` (a lane's thread) for each trial run.
+    trial when its last one ends; ``on_done(trial)`` (a lane's thread) for each trial run
+    to its end (not for one the cancel stopped).
     ``scenario``: the scenario file of every trial, or a function giving each trial's.
     A lane whose services fail fails its trial and starts afresh for the next one. Returns
     when every trial has run, or at once (running trials stop) when ``cancel`` is set."""
@@ -244,7 +245,8 @@ def run_lanes(todo: list[Trial], jobs: int, endpoint: str, scenario: str | Calla
                 lane = None
                 if failures and not trial.error:
                     trial.error = "\n".join(str(f) for f in failures)
-            on_done(trial)
+            if trial.ok or not cancel.is_set():  # a trial stopped by the cancel is not done
+                on_done(trial)
         if lane is not None:
             lane.close()
 
