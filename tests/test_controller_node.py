@@ -170,9 +170,12 @@ def test_drift_right_slows_left_at_50_hz_then_stops_when_the_stream_stops(bus, c
         assert status.u == pytest.approx(3.0 * status.theta_prime)
     stop_time, stop = next((t, m) for t, m in controller["cmd"] if m.mode == "stop")
     assert stop.v == [0.0, 0.0, 0.0, 0.0]
-    assert 0.1 <= stop_time - last_sent <= 0.16  # the timeout plus one control period and latency
-    stale = [f for _, f in controller["fault"] if f.code == "imu_stale"]
-    assert stale and stale[0].active
+    # not before the timeout; when after it is the watchdog's poll on the injected clock
+    # (test_the_watchdog_* above): over the bus it is the scheduler's on a loaded machine
+    assert stop_time - last_sent >= 0.1
+    # the fault goes out beside the stop command, not before it: waited for, not assumed
+    assert wait_until(lambda: any(f.code == "imu_stale" for _, f in controller["fault"]))
+    assert next(f for _, f in controller["fault"] if f.code == "imu_stale").active
     pub.put(imu(n))  # samples return: the fault clears and driving resumes
     pub.put(imu(n + 4))
     assert wait_until(lambda: any(not f.active for _, f in controller["fault"] if f.code == "imu_stale"))
