@@ -74,3 +74,54 @@ def test_a_refused_request_fails_its_trial_and_the_lane_goes_on(lane, tmp_path):
     good = lane.run(trial("decel-t0", "decel", 0), SCENARIO, tmp_path, distance_m=DISTANCE_M)
     assert good.ok, good.error
     assert read_messages(tmp_path / good.log, ["Truth"])["Truth"][-1].done
+
+
+def test_a_ctrl_c_waits_for_every_lane_to_close_before_it_propagates(monkeypatch, tmp_path):
+    """run_lanes re-raises a Ctrl-C only once every lane has stopped its run and closed (its
+    services and its zenoh session): a Ctrl-C that interrupts Thread.join in CPython 3.11
+    marks the still-running thread stopped, and the campaign then exited under a lane still
+    closing its session (SIGABRT, "exception not rethrown"). The lane here is a stand-in
+    whose run waits for the cancel and whose close takes 0.5 s; the Ctrl-C is a real SIGINT."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from services.lab import trials as trials_module
+
+    events: list[str] = []
+
+    class SlowToCloseLane:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def start(self):
+            return self
+
+        def run(self, trial, scenario, out, cancel, distance_m):
+            events.append("run")
+            cancel.wait()  # a trial in progress until the Ctrl-C cancels it
+            trial.error = "cancelled"
+            return trial
+
+        def close(self):
+            time.sleep(0.5)
+            events.append("closed")
+            return []
+
+    monkeypatch.setattr(trials_module, "Lane", SlowToCloseLane)
+    done: list = []
+    cancel = threading.Event()
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as a terminal gives it
+    sigint = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        sigint.start()
+        with pytest.raises(KeyboardInterrupt):
+            trials_module.run_lanes([trial("t0", "decel", 0), trial("t1", "decel", 1)], 1,
+                                    "tcp/127.0.0.1:1", SCENARIO, tmp_path, "rovers/ex1.toml", None,
+                                    cancel, done.append)
+    finally:
+        sigint.cancel()
+        signal.signal(signal.SIGINT, previous)
+    assert events == ["run", "closed"]  # the lane had closed when the Ctrl-C came out
+    assert done == []  # the cancelled trial is not reported as done; t1 never started
