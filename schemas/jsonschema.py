@@ -94,15 +94,16 @@ def frame_of(message) -> str:
 
 def logged_head(frame_id: str) -> bytes:
     """The start of a logged message of ``frame_id``: its header (``%d`` for its seconds and
-    nanoseconds), then ``%s`` for the message's JSON without its opening brace."""
-    return b'{"header":' + header_template(frame_id) + b",%s"
+    nanoseconds) and a comma; the message's JSON without its opening brace follows (joined
+    with ``+``: a ``%s`` of it costs more than the encoding, measured in issue 28)."""
+    return b'{"header":' + header_template(frame_id) + b","
 
 
 def logged_json(message, encoder: msgspec.json.Encoder) -> bytes:
     """The JSON of ``message`` as the log (and `rover foxglove`) carries it: a ``header``
     first (its stamp, its frame), then its fields."""
-    return logged_head(frame_of(message)) % (*divmod(message.stamp_ns, 1_000_000_000),
-                                             encoder.encode(message)[1:])
+    return (logged_head(frame_of(message)) % divmod(message.stamp_ns, 1_000_000_000)
+            + encoder.encode(message)[1:])
 
 
 _LOGGED: dict[type, type] = {}

@@ -216,7 +216,7 @@ class LogWriter:
         self._writer = self._call(fox.open_mcap, self._stream, context=self._context,
                                   writer_options=options)
         # per key (and raw or not): (the channel's log, type name, decoder, message head), the
-        # head: '{"header":<header_template>,%s' of its frame; (None, "", None, b"") for a key
+        # head: '{"header":<header_template>,' of its frame; (None, "", None, b"") for a key
         # no type is published on
         self._channels: dict[tuple[str, bool], tuple] = {}
         self._data: dict[str, tuple] = {}  # the same, by key, for the decoded channels
@@ -300,7 +300,7 @@ class LogWriter:
                     head = self._heads.get(wheel) or self._heads.setdefault(
                         wheel, logged_head(FRAME_IDS[type_name].format(wheel=wheel)))
                 stamp = message.stamp_ns
-                data = head % (*divmod(stamp, 1_000_000_000), self._json.encode(message)[1:])
+                data = head % divmod(stamp, 1_000_000_000) + self._json.encode(message)[1:]
                 if self.clock.mode == "auto":
                     self.clock.decide(stamp, log_time_ns, type_name in WALL_STAMPED)
                 self._add(log, data, stamp, log_time_ns)
