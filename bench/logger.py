@@ -21,7 +21,8 @@ so the achieved rate is checked too).
 Writes bench/results/logger.json: rate_msgs_per_s, lost, bare_rate_msgs_per_s, ratio, steps (each
 with the derived channels' counts, expected and recorded, and the logger's CPU seconds), and
 cpu_us_per_msg: the logger's CPU per message, a figure the machine's load moves little (its
-rusage with --cpu-messages put as fast as the bus takes them, less its rusage for none).
+rusage with --cpu-messages put as fast as the bus takes them, less its rusage for none), and
+file_bytes_per_msg: that trial's MCAP file over the messages in it.
 """
 
 from __future__ import annotations
@@ -231,13 +232,15 @@ def cpu_per_message(endpoint: str, cycle, messages: int, workdir: Path) -> dict:
             _, status, usage = os.wait4(proc.pid, 0)
             proc.returncode = os.waitstatus_to_exitcode(status)
         got = recorded(out, keys)["data"]
+        size = out.stat().st_size
         out.unlink()
         cpu[n] = usage.ru_utime + usage.ru_stime
     # per message recorded: on a loaded machine some arrive after the stop (late, counted by
     # the logger) and cost it next to nothing
     return {"cpu_us_per_msg": round(1e6 * (cpu[messages] - cpu[0]) / got, 2),
             "cpu_s_idle": round(cpu[0], 2), "cpu_s_with_messages": round(cpu[messages], 2),
-            "cpu_messages": messages, "cpu_messages_recorded": got}
+            "cpu_messages": messages, "cpu_messages_recorded": got,
+            "file_bytes_per_msg": round(size / got, 1)}  # the whole file (provenance included) a message
 
 
 def bare_main(endpoint: str) -> None:

@@ -31,7 +31,7 @@ Layout of a log (see docs/logging.md):
 The records are written by the Foxglove SDK's MCAP writer (foxglove-sdk, Rust: about 1.6 us
 of CPU a message against 5-30 us for the ``mcap`` package's pure-Python writer); it sets
 ``publish_time`` to the log time and ``sequence`` to its own count per channel (the message's
-stamp and ``seq`` are in its JSON). Chunks (zstd) are closed at least every
+stamp and ``seq`` are in its JSON). Chunks (lz4) are closed at least every
 ``flush_interval_s`` by :meth:`LogWriter.tick` (the SDK's flush: the chunk finished, the file
 flushed to the OS), so a writer killed with SIGKILL loses at most that interval (plus what was
 still queued); :func:`recover` rewrites such a file into a valid one. Reading and recovering
@@ -76,6 +76,11 @@ UNDECODABLE = "Undecodable"
 UNDECODABLE_SUFFIX = "/_undecodable"
 FLUSH_INTERVAL_S = 0.15  # close the chunk and flush the file at least this often [s]
 CHUNK_SIZE = 1 << 20  # a chunk is also closed when it reaches this size [bytes]
+# Chunks in lz4: the SDK compresses inline, in the writer thread. Measured on the bench's
+# traffic (issue 28, SDK log calls alone): 2.0 us a message and 57 B of file with lz4, 2.6 us
+# and 38 B with zstd (the SDK's default), 2.2 us and 39 B with zstd level 1, 1.6 us and 322 B
+# uncompressed. Foxglove and the mcap package (its lz4 dependency) read both.
+COMPRESSION = fox_mcap.MCAPCompression.Lz4
 # Channels of one log: a rover has about 20 keys (one per wheel for F/T, one fault key per
 # service); chosen 50x that, and no file of junk keys past it.
 MAX_CHANNELS = 1024
@@ -212,7 +217,8 @@ class LogWriter:
         self.undecodable: dict[str, int] = {}  # by error kind: decode, nonfinite, unknown_key
         self._stream = _Guarded(stream)
         self._context = fox.Context()
-        options = fox_mcap.MCAPWriteOptions(profile=PROFILE, chunk_size=chunk_size, compression_threads=0)
+        options = fox_mcap.MCAPWriteOptions(profile=PROFILE, chunk_size=chunk_size,
+                                            compression=COMPRESSION)
         self._writer = self._call(fox.open_mcap, self._stream, context=self._context,
                                   writer_options=options)
         # per key (and raw or not): (the channel's log, type name, decoder, message head), the
