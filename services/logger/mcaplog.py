@@ -62,6 +62,7 @@ from schemas.jsonschema import FOXGLOVE_SCHEMAS, FRAME_IDS, JSON_DIR, logged_hea
 from schemas.keys import Keys
 from schemas.messages import MESSAGE_TYPES, rejection
 from services.config import ConfigError
+from services.logger.decode import checked_decoder
 from services.logger.views import TruthViews
 
 __all__ = [
@@ -272,7 +273,7 @@ class LogWriter:
                 return found
             log = self._new_channel(key + UNDECODABLE_SUFFIX if raw else key,
                                     UNDECODABLE if raw else type_name, {"key": key, "type": type_name})
-            decoder = None if raw else msgspec.msgpack.Decoder(MESSAGE_TYPES[type_name])
+            decoder = None if raw else checked_decoder(MESSAGE_TYPES[type_name])
             frame = FRAME_IDS.get(type_name, "")
             head = b"" if "{" in frame else logged_head(frame)  # per wheel: found per message
             found = self._channels[(key, raw)] = (log, type_name, decoder, head)
@@ -297,7 +298,7 @@ class LogWriter:
             error = "unknown_key: no message type is published on this key"
         else:
             try:
-                message = decoder.decode(payload)
+                message = decoder(payload)
             except msgspec.DecodeError as exc:
                 error = "%s: %s" % rejection(exc, type_name)  # NaN and inf fail here too
             else:
