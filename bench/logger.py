@@ -21,8 +21,10 @@ so the achieved rate is checked too).
 Writes bench/results/logger.json: rate_msgs_per_s, lost, bare_rate_msgs_per_s, ratio, steps (each
 with the derived channels' counts, expected and recorded, and the logger's CPU seconds), and
 cpu_us_per_msg: the logger's CPU per message, a figure the machine's load moves little (its
-rusage with --cpu-messages put as fast as the bus takes them, less its rusage for none), and
-file_bytes_per_msg: that trial's MCAP file over the messages in it.
+rusage with --cpu-messages put as fast as the bus takes them, less its rusage for none),
+file_bytes_per_msg: that trial's MCAP file over the messages in it, and polled_floor: what
+zenoh-python alone costs a polled subscriber per sample at 100,000 msg/s (taking each sample,
+and also copying its payload and key, as the logger's take does: CPU us a sample received).
 """
 
 from __future__ import annotations
@@ -243,6 +245,67 @@ def cpu_per_message(endpoint: str, cycle, messages: int, workdir: Path) -> dict:
             "file_bytes_per_msg": round(size / got, 1)}  # the whole file (provenance included) a message
 
 
+FLOOR_RATE = 100_000  # msg/s offered to the polled floor subscribers
+FLOOR_TAKES = ("try_recv", "try_recv+payload+key")  # what the floor subscriber does per sample
+
+
+def polled_floor(endpoint: str, cycle, duration_s: float) -> dict:
+    """zenoh-python's own cost per sample, without the logger: a subscriber on a polled FIFO
+    (as Bus.subscribe_polled) that only takes each sample, or also copies its payload and
+    key to Python (what the logger's take does), at FLOOR_RATE for ``duration_s``: its CPU
+    microseconds (every thread) per sample received, and how many it received."""
+    out = {}
+    for take in FLOOR_TAKES:
+        proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--polled", take,
+                                 "--connect", endpoint], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        try:
+            with Bus(BusConfig(connect=[endpoint]), "bench") as bus:
+                if not bus.wait_alive({"bare"}, 20):
+                    raise RuntimeError("polled subscriber did not come up")
+                time.sleep(0.3)
+                cpu0 = cpu_seconds(proc.pid)
+                with zenoh.open(zenoh_client(endpoint)) as session:
+                    sent, _ = offer(session, cycle, FLOOR_RATE, duration_s)
+                time.sleep(0.5)
+                cpu_s = cpu_seconds(proc.pid) - cpu0
+        finally:
+            proc.send_signal(signal.SIGINT)
+            stdout, _ = proc.communicate(timeout=60)
+        got = int(stdout.strip().splitlines()[-1])
+        out[take] = {"cpu_us_per_msg": round(1e6 * cpu_s / max(got, 1), 2), "sent": sent, "received": got}
+    return out
+
+
+def polled_main(endpoint: str, take: str) -> None:
+    """A floor: a polled subscriber on rover/** taking up to 1,024 samples at a time (and,
+    with take ``try_recv+payload+key``, copying each payload and key as the logger does);
+    prints the count at exit."""
+    count = 0
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    copy = take != FLOOR_TAKES[0]
+    with zenoh.open(zenoh_client(endpoint)) as session:
+        sub = session.declare_subscriber(Keys().all, zenoh.handlers.FifoChannel(4096))
+        token = session.liveliness().declare_token(Keys().alive("bare"))
+        try_recv = sub.try_recv
+        while not stop.is_set():
+            got = 0
+            for _ in range(1024):
+                sample = try_recv()
+                if sample is None:
+                    break
+                if copy:
+                    sample.payload.to_bytes(), str(sample.key_expr)
+                got += 1
+            count += got
+            if not got:
+                time.sleep(0.002)
+        token.undeclare()
+        sub.undeclare()
+    print(count, flush=True)
+
+
 def bare_main(endpoint: str) -> None:
     """The floor: a zenoh subscriber on rover/** that only counts; prints the count at exit."""
     count = 0
@@ -270,10 +333,13 @@ def main() -> None:
     parser.add_argument("--cpu-messages", type=int, default=100_000,
                         help="messages of the CPU-per-message trial (default 100,000; 0: none)")
     parser.add_argument("--bare", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--polled", choices=FLOOR_TAKES, help=argparse.SUPPRESS)
     parser.add_argument("--connect", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.bare:
         return bare_main(args.connect)
+    if args.polled:
+        return polled_main(args.connect, args.polled)
     rates = [float(r) for r in args.rates.split(",")] if args.rates else DEFAULT_RATES
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", endpoint],
@@ -283,6 +349,7 @@ def main() -> None:
     print(f"message sizes {sizes} B, {len(cycle)} per cycle; {args.duration:g} s per trial")
     steps, best = [], {"logger": None, "bare": None}
     cpu: dict = {}
+    floor: dict = {}
     try:
         time.sleep(1.0)
         with tempfile.TemporaryDirectory() as tmp:
@@ -290,6 +357,10 @@ def main() -> None:
                 cpu = cpu_per_message(endpoint, cycle, args.cpu_messages, Path(tmp))
                 print(f"logger CPU: {cpu['cpu_us_per_msg']} us a message ({cpu['cpu_messages_recorded']} "
                       f"of {cpu['cpu_messages']} recorded; {cpu['cpu_s_idle']} s without any)", flush=True)
+            floor = polled_floor(endpoint, cycle, args.duration)
+            print("zenoh-python floor at %d msg/s: " % FLOOR_RATE + ", ".join(
+                f"{take} {f['cpu_us_per_msg']} us a message ({f['received']} of {f['sent']})"
+                for take, f in floor.items()), flush=True)
             for kind in ("logger", "bare"):
                 for rate in rates:
                     step = trial(kind, endpoint, cycle, rate, args.duration, Path(tmp))
@@ -313,6 +384,7 @@ def main() -> None:
         "bare_capped_by_rates": bool(best["bare"]) and best["bare"]["offered"] == rates[-1],
         "logger_first_failure": failed_logger,
         **cpu,
+        "polled_floor": floor,
         "loadavg": [round(x, 2) for x in os.getloadavg()],
         "duration_s": args.duration,
         "message_sizes_bytes": sizes,
