@@ -357,10 +357,6 @@ def main() -> None:
                 cpu = cpu_per_message(endpoint, cycle, args.cpu_messages, Path(tmp))
                 print(f"logger CPU: {cpu['cpu_us_per_msg']} us a message ({cpu['cpu_messages_recorded']} "
                       f"of {cpu['cpu_messages']} recorded; {cpu['cpu_s_idle']} s without any)", flush=True)
-            floor = polled_floor(endpoint, cycle, args.duration)
-            print("zenoh-python floor at %d msg/s: " % FLOOR_RATE + ", ".join(
-                f"{take} {f['cpu_us_per_msg']} us a message ({f['received']} of {f['sent']})"
-                for take, f in floor.items()), flush=True)
             for kind in ("logger", "bare"):
                 for rate in rates:
                     step = trial(kind, endpoint, cycle, rate, args.duration, Path(tmp))
@@ -370,6 +366,10 @@ def main() -> None:
                     if not step["ok"]:
                         break
                     best[kind] = step
+            floor = polled_floor(endpoint, cycle, args.duration)
+            print("zenoh-python floor at %d msg/s: " % FLOOR_RATE + ", ".join(
+                f"{take} {f['cpu_us_per_msg']} us a message ({f['received']} of {f['sent']})"
+                for take, f in floor.items()), flush=True)
     finally:
         router.send_signal(signal.SIGINT)
         router.wait(20)
