@@ -41,6 +41,7 @@ import platform
 import subprocess
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import BinaryIO
@@ -400,14 +401,30 @@ def main(args: argparse.Namespace) -> int:
     finished = False
     try:
         with Bus(config, SERVICE) as bus:
-            def fault(code, reason, key="", count=1, force=False, active=True):
-                bus.fault(code, reason, key=key, count=count, force=force, active=active)
+            # Faults are put by the main thread, never by the writer thread: the writer is the
+            # only reader of the subscription's FIFO, and a put that waits (the fault key
+            # blocks when congested) while that FIFO is full and holds zenoh's receiving
+            # waited forever (issue 28: bench/logger.py's logger hung at a queue_overflow).
+            faults: dict[tuple[str, str], tuple] = {}  # (code, key) -> the newest report
+            faults_lock = threading.Lock()
+
+            def fault(code, reason, key="", count=1, force=False, active=True):  # any thread
+                with faults_lock:
+                    held = faults.pop((code, key), None)  # superseded (counts are running totals)
+                    faults[(code, key)] = (reason, count, force or (held is not None and held[2]), active)
+
+            def send_faults() -> None:  # the main thread
+                with faults_lock:
+                    due = list(faults.items())
+                    faults.clear()
+                for (code, key), (reason, count, force, active) in due:
+                    bus.fault(code, reason, key=key, count=count, force=force, active=active)
 
             def failed(exc: BaseException) -> None:  # the writer thread, once
                 last = recorder.last_writer
-                bus.fault("io_error", f"{_errno_name(exc)}: {exc}: recording into {_path(files, last)} "
-                          f"stopped; {last.flushed if last else 0} messages are in the file (rover log "
-                          "recover)", force=True)
+                fault("io_error", f"{_errno_name(exc)}: {exc}: recording into {_path(files, last)} "
+                      f"stopped; {last.flushed if last else 0} messages are in the file (rover log "
+                      "recover)", force=True)
                 stop.set()
 
             runs = None
@@ -440,10 +457,13 @@ def main(args: argparse.Namespace) -> int:
             try:
                 while not stop.wait(HOLE_CHECK_S):
                     recorder.check_holes(time.monotonic())
+                    send_faults()
             finally:
+                send_faults()
                 if recorder.failure is not None:
                     bus.close()  # the token and the subscription go at once: health checks see it
                 finished = recorder.stop(args.stop_timeout)
+                send_faults()  # the writer's last reports (the final drop count)
     finally:
         for _, stream in files.values():
             try:
