@@ -13,6 +13,7 @@ message) is the answer. No zenoh here.
 
 from __future__ import annotations
 
+import operator
 import typing
 from typing import Callable
 
@@ -20,9 +21,10 @@ import msgspec
 
 __all__ = ["checked_decoder", "MAX_SEEN"]
 
-# Values of one field remembered as valid: a rover's wheels and modes are a handful; chosen
-# so that a publisher of endless distinct names cannot grow the set without bound (past it,
-# a new value is checked by the real type every time: slower, never wrong).
+# Values (of a type's patterned fields together) remembered as valid: a rover's wheels and
+# modes are a handful; chosen so that a publisher of endless distinct names cannot grow the
+# set without bound (past it, a new value is checked by the real type every time: slower,
+# never wrong).
 MAX_SEEN = 1024
 
 
@@ -42,19 +44,19 @@ def checked_decoder(type_: type[msgspec.Struct]) -> Callable[[bytes], msgspec.St
     twin = msgspec.defstruct(f"Checked{type_.__name__}", [(name, str) for name in fields],
                              bases=(type_,), kw_only=True)
     lenient = msgspec.msgpack.Decoder(twin).decode
-    seen = [(name, set()) for name in fields]
+    values = operator.attrgetter(*fields)  # the value (a tuple of them for several fields)
+    valid: set = set()
 
     def decode(payload: bytes) -> msgspec.Struct:
         try:
             message = lenient(payload)
         except msgspec.DecodeError:
             return strict(payload)  # raises the real type's error
-        for name, valid in seen:
-            value = getattr(message, name)
-            if value not in valid:
-                message = strict(payload)  # raises if the value breaks the pattern
-                if len(valid) < MAX_SEEN:
-                    valid.add(value)
+        seen = values(message)
+        if seen not in valid:
+            message = strict(payload)  # raises if a value breaks its pattern
+            if len(valid) < MAX_SEEN:
+                valid.add(seen)
         return message
 
     return decode
