@@ -31,7 +31,7 @@ Layout of a log (see docs/logging.md):
 The records are written by the Foxglove SDK's MCAP writer (foxglove-sdk, Rust: about 1.6 us
 of CPU a message against 5-30 us for the ``mcap`` package's pure-Python writer); it sets
 ``publish_time`` to the log time and ``sequence`` to its own count per channel (the message's
-stamp and ``seq`` are in its JSON). Chunks (lz4) are closed at least every
+stamp and ``seq`` are in its JSON). Chunks (zstd) are closed at least every
 ``flush_interval_s`` by :meth:`LogWriter.tick` (the SDK's flush: the chunk finished, the file
 flushed to the OS), so a writer killed with SIGKILL loses at most that interval (plus what was
 still queued); :func:`recover` rewrites such a file into a valid one. Reading and recovering
@@ -77,11 +77,12 @@ UNDECODABLE = "Undecodable"
 UNDECODABLE_SUFFIX = "/_undecodable"
 FLUSH_INTERVAL_S = 0.15  # close the chunk and flush the file at least this often [s]
 CHUNK_SIZE = 1 << 20  # a chunk is also closed when it reaches this size [bytes]
-# Chunks in lz4: the SDK compresses inline, in the writer thread. Measured on the bench's
-# traffic (issue 28, SDK log calls alone): 2.0 us a message and 57 B of file with lz4, 2.6 us
-# and 38 B with zstd (the SDK's default), 2.2 us and 39 B with zstd level 1, 1.6 us and 322 B
-# uncompressed. Foxglove and the mcap package (its lz4 dependency) read both.
-COMPRESSION = fox_mcap.MCAPCompression.Lz4
+# Chunks in zstd (the SDK's default; it compresses inline, in the writer thread). The SDK's
+# log calls alone on the bench's traffic (issue 28): 2.6 us a message and 38 B of file with
+# zstd, 2.0 us and 57 B with lz4; but over the bus (`python bench/logger.py --rates
+# 20000,30000`, alternated, same minutes) the lz4 logger lost messages in 3 of 4 runs and the
+# zstd one in 0 of 2: zstd kept, with the smaller file. Foxglove and the mcap package read both.
+COMPRESSION = fox_mcap.MCAPCompression.Zstd
 # Channels of one log: a rover has about 20 keys (one per wheel for F/T, one fault key per
 # service); chosen 50x that, and no file of junk keys past it.
 MAX_CHANNELS = 1024
