@@ -22,13 +22,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from services.lab.trials import free_endpoint  # noqa: E402
+
 RESULTS = ROOT / "bench" / "results" / "zenoh_floor.json"
 PAYLOAD_BYTES = 150  # about a Wrench or an Imu message of the stack
 TICK = os.sysconf("SC_CLK_TCK")
@@ -67,12 +70,6 @@ def cpu_s(pid: int) -> float:
     """User + system CPU seconds of ``pid`` so far."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / TICK
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def measure(rate: float, subscribers: int, seconds: float) -> dict:

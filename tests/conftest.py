@@ -17,6 +17,8 @@ import pytest
 for _name, _value in (("CI", "1"), ("TELEMETRY_ENABLED", "false"), ("RERUN_TELEMETRY", "0")):
     os.environ.setdefault(_name, _value)
 
+from services.lab.trials import free_port  # noqa: E402,F401  (the tests' free ports)
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -28,10 +30,6 @@ def terminal_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Processes:

@@ -9,6 +9,7 @@ and the entrapment campaign (services.lab.entrapment: each trial on its own scen
 
 from __future__ import annotations
 
+import random
 import socket
 import threading
 import time
@@ -96,11 +97,30 @@ def run_trial(trial: Trial, endpoint: str, scenario: str, out: Path, extra_plant
     return trial
 
 
+EPHEMERAL_PORTS = Path("/proc/sys/net/ipv4/ip_local_port_range")
+LOWEST_FREE_PORT = 10_000  # chosen: above the well-known and most registered servers' ports
+
+
+def free_port() -> int:
+    """A free port of 127.0.0.1 below the kernel's ephemeral range: one bound and released
+    inside that range can be taken by any outgoing connection before the server listens on
+    it (a test's secured router once found its port in use)."""
+    text = EPHEMERAL_PORTS.read_text() if EPHEMERAL_PORTS.exists() else "32768 60999"
+    below = int(text.split()[0])
+    for _ in range(200):
+        port = random.randrange(LOWEST_FREE_PORT, below)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise OSError(f"no free port of 127.0.0.1 between {LOWEST_FREE_PORT} and {below}")
+
+
 def free_endpoint() -> str:
     """A TCP endpoint on a free port of 127.0.0.1 (for a router)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 class Lane:
